@@ -35,6 +35,10 @@ NonNegativeFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Name = Annotated[str, Field(pattern=ROBOT_ID_PATTERN)]
 
+# A scenario's robots publish at phases spread evenly over this share of the time between
+# the previous step's start and the tick's start (AgentConfig.publish_phase).
+PUBLISH_SPREAD = 0.8
+
 # Scenario robot model -> HAL backend that simulates it.
 SIM_BACKENDS = {"single-integrator": "sim-single-integrator", "p3dx": "sim-p3dx"}
 # Backends whose controlled point is the robot itself (no lookahead ahead of an axle).
@@ -112,6 +116,15 @@ class AgentConfig(_Section):
     tick_s: PositiveFloat = 0.1
     gather_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.4
     """Gather deadline as a fraction of the tick (DESIGN.md section 2: 0.4 h)."""
+    publish_phase: Annotated[float, Field(gt=-1, lt=1, allow_inf_nan=False)] = 0.0
+    """When this robot reads its HAL and publishes its tick-k state, as a fraction of the tick
+    from the tick's start: ``t0 + (k + publish_phase) h``, between the previous step's start
+    and the gather deadline, ``-(1 - gather_fraction) < publish_phase < gather_fraction``.
+    The state says where the step in progress ends (at the gather deadline), which is the
+    same whenever it is read, so robots of one swarm can publish at different phases: a
+    scenario spreads them over ``PUBLISH_SPREAD`` of the tick before its start, so robots
+    sharing CPUs or a radio channel do not all send at the same instant. Deadline, steps and
+    tick numbers stay on the shared grid."""
     stale_after_ticks: Annotated[int, Field(ge=1, le=10_000)] = 5
     """A linked neighbour with no state this many ticks -> hold."""
     startup_ticks: Annotated[int, Field(ge=0, le=10_000)] = 100
@@ -121,6 +134,14 @@ class AgentConfig(_Section):
     """Robots to hear once before the first move, even before discovery finds them (a
     scenario: every other robot). Without it, a peer whose session comes up late (lossy
     links) is missed at start-up, and a pair at r - omega < d < r never links."""
+    follow: Literal["reach", "all"] = "reach"
+    """Whose states to hear every tick once moving: ``reach``, only robots that could come
+    within range before their next beacon (``agent.links.robots_to_follow``); ``all``, every
+    robot's (N - 1 states a tick, what the swarm sends grows as N^2). Before its first move
+    a robot hears everyone."""
+    beacon_every_ticks: Annotated[int, Field(ge=1, le=1000)] = 10
+    """Every this many ticks a robot's state also goes out on its beacon key, which every
+    robot hears (1 s at 10 Hz): where the robots one does not follow are."""
     dead_after_s: PositiveFloat = 2.0
     """Liveliness gone and silent this long (wall seconds) -> declared dead, link dropped."""
     t0: NonNegativeFloat = 0.0
@@ -133,6 +154,15 @@ class AgentConfig(_Section):
     controller: ControllerParameters
     transport: TransportConfig = TransportConfig()
     obstacles: list[ObstacleDisk] = []
+
+    @model_validator(mode="after")
+    def _phase_between_step_start_and_deadline(self) -> "AgentConfig":
+        if not -(1.0 - self.gather_fraction) < self.publish_phase < self.gather_fraction:
+            raise ValueError(
+                f"publish_phase = {self.publish_phase} must lie between -(1 - gather_fraction) = "
+                f"{-(1.0 - self.gather_fraction):.3g} (the previous step's start) and "
+                f"gather_fraction = {self.gather_fraction:.3g} (the gather deadline)")
+        return self
 
     @property
     def tick_wall_s(self) -> float:
@@ -234,6 +264,9 @@ def agent_config_from_scenario(
         "t0": t0,
         "time_scale": time_scale,
         "expected_peers": [other for other in ids if other != robot_id],
+        # Spread over the tick so the swarm does not wake, send and receive in one burst
+        # (default gather deadline 0.4 h: phases from 0 down to -0.48 h).
+        "publish_phase": -PUBLISH_SPREAD * (1.0 - AgentConfig.model_fields["gather_fraction"].default) * index / len(ids),
         "hal": {"backend": backend, "options": options},
         "swarm_params": {
             "comm_range": scenario.swarm.comm_range,

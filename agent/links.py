@@ -11,7 +11,8 @@ agent keeps a set of neighbour ids. Both decide with ``link_kept``.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
@@ -122,3 +123,43 @@ def is_connected(pairs: np.ndarray, robot_count: int) -> bool:
         if np.array_equal(updated, labels):
             return bool(np.all(labels == 0))
         labels = updated
+
+
+def robots_to_follow(
+    own_position: np.ndarray,
+    known: Mapping[str, tuple[np.ndarray, float]],
+    unknown: Iterable[str],
+    links: frozenset[str],
+    followed: frozenset[str],
+    reach_range_m: float,
+    max_speed_mps: float,
+    update_period_s: float,
+) -> frozenset[str]:
+    """The robots whose state one robot must hear every tick: those that could come within
+    ``reach_range_m`` (the communication range r, or a body's reach if larger) before it next
+    learns where they are. The others it follows by their beacons only.
+
+    :param known: robot id -> (last known position [m], its age [s]).
+    :param unknown: robots alive or expected whose position was never heard: followed.
+    :param links: linked neighbours: always followed.
+    :param followed: the robots followed now (they stay until clearly out of reach).
+    :param update_period_s: longest time until a new position of every robot arrives if
+        nothing is lost (beacon period plus delivery and subscription set-up).
+
+    Robot j, last seen ``age`` s ago at distance d, can be within r of this robot before
+    the next update only if d < r + V (age + 2 T): both move at most V, j for ``age + T``
+    and this robot for ``T``.
+    A lost beacon ages the position, which widens the reach: a silent robot is followed.
+    Once followed, a robot stays until d >= reach + V T (hysteresis against churn).
+    """
+    own = np.asarray(own_position, dtype=float).reshape(2)
+    chosen = set(links) | set(unknown)
+    travel_m = max_speed_mps * update_period_s
+    for robot, (position, age_s) in known.items():
+        reach_m = reach_range_m + max_speed_mps * max(age_s, 0.0) + 2.0 * travel_m
+        if robot in followed:
+            reach_m += travel_m
+        offset = np.asarray(position, dtype=float).reshape(2) - own
+        if math.hypot(float(offset[0]), float(offset[1])) < reach_m:
+            chosen.add(robot)
+    return frozenset(chosen)

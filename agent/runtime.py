@@ -6,7 +6,10 @@ same loop drives a simulated or a real base.
 
 Timing: tick k starts at wall time ``t0 + k * tick_s / time_scale``. The robot's own clock
 (state ``t``, sim backends) reads ``t0 + (wall - t0) * time_scale``, so tick k is robot time
-``t0 + k * tick_s`` on every robot.
+``t0 + k * tick_s`` on every robot. A robot wakes for tick k at its ``publish_phase`` of the
+tick (``t0 + (k + phase) h``: robots need not wake together); the gather deadline and every
+step start, ``t0 + (k + gather_fraction) h``, are the same for all. The truth of tick k is the
+true pose at that step start, where the tick-k state says the robot is (the simulator's x_k).
 
 Safety rules applied here (decisions stay in ``agent.brain``):
 - e-stop latched -> wheels stopped at once, mode ``estop``, until the transport's latch is reset;
@@ -29,6 +32,7 @@ import json
 import logging
 import math
 import time
+import zlib
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Protocol
@@ -37,7 +41,7 @@ import numpy as np
 
 from agent.brain import decide
 from agent.config import AgentConfig
-from agent.links import next_link_set
+from agent.links import next_link_set, robots_to_follow
 from agent.messages import StateMessage, TruthMessage
 from agent.views import LocalViews
 
@@ -118,7 +122,7 @@ class Reachability:
 class TransportLike(Protocol):
     """What the loop needs of ``agent.transport.Transport`` (the real one, or a test double)."""
 
-    def publish_state(self, message: StateMessage) -> None: ...
+    def publish_state(self, message: StateMessage, beacon: bool = False) -> None: ...
     def publish_truth(self, message: TruthMessage) -> None: ...
     def wait_for_states(self, tick: int, robot_ids: Iterable[str], timeout_s: float) -> dict[str, tuple[StateMessage, float]]: ...
     def latest_states(self) -> dict[str, tuple[StateMessage, float]]: ...
@@ -126,6 +130,7 @@ class TransportLike(Protocol):
     def peer_liveness(self) -> dict[str, Any]: ...
     def connected(self) -> bool: ...
     def estop_latched(self) -> bool: ...
+    def follow(self, robot_ids: Iterable[str] | None) -> None: ...
 
 
 class HalLike(Protocol):
@@ -259,12 +264,19 @@ class AgentRuntime:
         self.hal_fault: str | None = None
         """Why the HAL is unhealthy (None while it is healthy)."""
         self._last_pose: Any = None
+        # Beacon ticks are spread over the swarm by id (a stable hash, not Python's salted one).
+        self._beacon_phase = zlib.crc32(config.id.encode()) % config.beacon_every_ticks
+        self._followed: frozenset[str] | None = None  # None: every robot (start-up)
 
     # -------------------------------------------------------------- timing
 
     def tick_start_s(self, tick: int) -> float:
         """Nominal wall time at which ``tick`` starts [s]."""
         return self.config.t0 + tick * self.period_s
+
+    def wake_s(self, tick: int) -> float:
+        """Wall time at which this robot reads its HAL and publishes for ``tick`` [s]."""
+        return self.tick_start_s(tick) + self.config.publish_phase * self.period_s
 
     def robot_time_s(self, tick: int) -> float:
         """Robot time of ``tick`` [s]: ``t0 + tick * tick_s``."""
@@ -309,10 +321,10 @@ class AgentRuntime:
                     break
                 if until_tick is not None and tick > until_tick:
                     break
-                self._wait_until(self.tick_start_s(tick))
+                self._wait_until(self.wake_s(tick))
                 if self._stop_requested:
                     break
-                late_by = self.clock() - self.tick_start_s(tick)
+                late_by = self.clock() - self.wake_s(tick)
                 if late_by >= self.period_s:
                     # Too late for this tick's gather: skip to the tick in progress.
                     missed = int(late_by // self.period_s)
@@ -320,7 +332,7 @@ class AgentRuntime:
                     log_event(self.logger, logging.WARNING, "ticks_skipped", tick=tick, skipped=missed,
                               late_ms=round(late_by * 1000, 3))
                     tick += missed
-                    late_by = self.clock() - self.tick_start_s(tick)
+                    late_by = self.clock() - self.wake_s(tick)
                 self.stats.start_lateness_s.append(max(late_by, 0.0))
                 self.step(tick)
                 ran += 1
@@ -343,6 +355,7 @@ class AgentRuntime:
     def step(self, tick: int) -> TickReport:
         """Run tick ``tick`` now: read, publish, gather until the deadline, decide, command."""
         tick_start = self.tick_start_s(tick)
+        woke = self.wake_s(tick)
         pose = self._read_hal(tick)
         fault = self._hal_health(tick, pose)
         if pose is None:  # the HAL failed to read: hold at the last known pose
@@ -364,7 +377,6 @@ class AgentRuntime:
         # truth t: the tick's nominal robot time (the monitor groups truth by tick).
         published_mode = "estop" if estop else ("hold" if fault is not None else self.mode)
         self._publish(tick, self.robot_now_s(), position, pose.heading_rad, published_mode)
-        self._publish_truth(self.robot_time_s(tick))
 
         # Gather: linked neighbours (and, before the first move, every peer we can hear).
         awaited = {j for j in self.links if j not in self.dead}
@@ -454,17 +466,20 @@ class AgentRuntime:
         if estop or not self._estop(tick):  # re-check: an e-stop during gather wins
             if estop or fault is not None:
                 self._safe_stop()
+                self._at_step_start(tick)
             else:
                 self._command(tick, velocity)
         else:
             self._safe_stop()
             self.mode = mode = "estop"
             velocity = np.zeros(2)
+            self._at_step_start(tick)
         self.velocity = velocity
         if float(np.linalg.norm(velocity)) > 0.0:
             self.moved = True
+        self._follow(tick, position, states)
         self.stats.ticks += 1
-        self.stats.loop_time_s.append(max(self.clock() - tick_start, 0.0))
+        self.stats.loop_time_s.append(max(self.clock() - woke, 0.0))
         return TickReport(tick, mode, (float(velocity[0]), float(velocity[1])), links, missing, stale,
                           frozenset(newly_dead), frozenset(broken))
 
@@ -486,8 +501,9 @@ class AgentRuntime:
             links=tuple(sorted(self.links)), mode=mode,
         )
         self.seq += 1
+        beacon = (tick + self._beacon_phase) % self.config.beacon_every_ticks == 0
         try:
-            self.transport.publish_state(message)
+            self.transport.publish_state(message, beacon=beacon)
         except Exception:
             self.logger.exception("publish failed", extra={"event": "publish_failed", "fields": {"tick": tick}})
 
@@ -536,9 +552,7 @@ class AgentRuntime:
         where the HAL stops the wheels. The schedule is nominal: a late command runs for
         what is left of its step, so lateness never accumulates and never stretches a step
         beyond the segment the guard planned."""
-        gather_s = self.config.gather_fraction * self.config.tick_s
-        step_start_robot_s = self.robot_time_s(tick) + gather_s
-        self._wait_until(self.wall_time_of(step_start_robot_s - STEP_HANDOVER_S))
+        step_start_robot_s = self._at_step_start(tick)
         step_end_robot_s = step_start_robot_s + self.config.tick_s
         duration_s = step_end_robot_s - self.robot_now_s()
         if duration_s <= 0:  # this tick's step is already over: stay
@@ -550,6 +564,41 @@ class AgentRuntime:
         except Exception:
             self.logger.exception("hal command failed", extra={"event": "hal_command_failed", "fields": {"tick": tick}})
             self._safe_stop()
+
+    def _at_step_start(self, tick: int) -> float:
+        """Wait for the start of step ``tick`` (the gather deadline, less the handover) and
+        publish the truth of tick ``tick`` there: every robot's true pose at one instant,
+        whatever its publish phase. Returns the step start [s, robot time]."""
+        step_start_robot_s = self.robot_time_s(tick) + self.config.gather_fraction * self.config.tick_s
+        self._wait_until(self.wall_time_of(step_start_robot_s - STEP_HANDOVER_S))
+        self._publish_truth(self.robot_time_s(tick))
+        return step_start_robot_s
+
+    def _follow(self, tick: int, position: np.ndarray, states: dict[str, tuple[StateMessage, float]]) -> None:
+        """Hear, from the next tick on, the robots that may come within reach (all of them
+        before the first move, or with ``follow = "all"``); the rest by their beacons."""
+        if self.config.follow == "all" or not self.moved:
+            wanted: frozenset[str] | None = None
+        else:
+            tick_s = self.config.tick_s
+            known = {j: (np.asarray(m.pos, dtype=float), (tick - m.tick) * tick_s) for j, (m, _) in states.items()}
+            peers = self.transport.alive_peers() | set(self.config.expected_peers)
+            wanted = robots_to_follow(
+                position, known, unknown=[j for j in peers if j not in known], links=self.links,
+                followed=self._followed or frozenset(),
+                reach_range_m=max(self.settings.comm_range, 2.0 * self.settings.robot_radius + 2.0 * self.settings.max_speed * tick_s),
+                max_speed_mps=self.settings.max_speed,
+                update_period_s=(self.config.beacon_every_ticks + 2) * tick_s,
+            )
+        if wanted == self._followed:
+            return
+        try:
+            self.transport.follow(None if wanted is None else sorted(wanted))
+            self._followed = wanted
+            log_event(self.logger, logging.DEBUG, "follow", tick=tick,
+                      robots="all" if wanted is None else sorted(wanted))
+        except Exception:
+            self.logger.exception("follow failed", extra={"event": "follow_failed", "fields": {"tick": tick}})
 
     def _publish_truth(self, robot_t: float) -> None:
         truth = getattr(self.hal, "truth", None)

@@ -89,7 +89,14 @@ def estop_key(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_checked_name('swarm', swarm)}/estop"
 
 
-def all_robots_key(swarm: str, topic: Literal["state", "alive", "truth"]) -> str:
+def beacon_key(swarm: str, robot_id: str) -> str:
+    """``tether/<swarm>/robot/<id>/beacon``: a copy of every ``beacon_every_ticks``-th state,
+    heard by every robot of the swarm (how a robot learns where far robots are while it
+    follows only those within reach on their state keys)."""
+    return f"{KEY_PREFIX}/{_checked_name('swarm', swarm)}/robot/{_checked_name('robot id', robot_id)}/beacon"
+
+
+def all_robots_key(swarm: str, topic: Literal["state", "alive", "truth", "beacon"]) -> str:
     """``tether/<swarm>/robot/*/<topic>``: every robot's key of one topic."""
     return f"{KEY_PREFIX}/{_checked_name('swarm', swarm)}/robot/*/{topic}"
 
@@ -359,6 +366,9 @@ class TransportStatistics:
     """Dropped on purpose by the fault layer: ``drop``, ``partition``, ``delay_overflow``."""
     callback_errors: int
     """Unexpected exceptions caught in Zenoh callbacks (a bug if not 0)."""
+    duplicates: int
+    """A state heard on both keys of a robot (its state and its beacon): the second copy is
+    ignored, not rejected. (A copy on the same key is a replay: rejected, ``old_seq``.)"""
 
 
 # ----------------------------------------------------------------------- transport
@@ -399,6 +409,8 @@ class Transport:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._states: dict[str, tuple[StateMessage, float]] = {}
+        self._last_payload: dict[str, tuple[bytes, bool]] = {}  # per robot: last accepted, via beacon
+        self._duplicates = 0
         self._awaited: set[str] = set()  # robots a gather waits for (wait_for_states)
         self._awaited_tick = 0
         self._truths: dict[str, tuple[TruthMessage, float]] = {}
@@ -412,7 +424,13 @@ class Transport:
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._state_publisher: Any = None
+        self._beacon_publisher: Any = None
         self._truth_publisher: Any = None
+        # Whose states we subscribe to: None = every robot (one wildcard subscriber),
+        # else one subscriber per followed robot (see follow()).
+        self._followed: set[str] | None = None
+        self._all_states_subscriber: Any = None
+        self._state_subscribers: dict[str, Any] = {}
         self._estop_publisher: Any = None
         self._delay_line: _DelayLine | None = None
         self._closed = False
@@ -446,12 +464,9 @@ class Transport:
     def _declare(self, session: zenoh.Session) -> None:
         liveliness = session.liveliness()
         # Subscribers first, so nothing published right after open() is missed locally.
-        self._entities.append(
-            session.declare_subscriber(
-                all_robots_key(self.swarm, "state"), self._on_state_sample,
-                allowed_origin=zenoh.Locality.REMOTE,
-            )
-        )
+        self._all_states_subscriber = self._declare_state_subscriber(session, all_robots_key(self.swarm, "state"))
+        if self.robot_id is not None:
+            self._entities.append(self._declare_state_subscriber(session, all_robots_key(self.swarm, "beacon")))
         self._entities.append(
             liveliness.declare_subscriber(
                 all_robots_key(self.swarm, "alive"), self._on_liveliness_sample, history=True
@@ -484,14 +499,59 @@ class Transport:
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
                 express=True,
             )
+            self._beacon_publisher = session.declare_publisher(
+                beacon_key(self.swarm, self.robot_id),
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+                express=True,
+            )
             self._truth_publisher = session.declare_publisher(
                 truth_key(self.swarm, self.robot_id),
                 congestion_control=zenoh.CongestionControl.DROP,
                 express=True,
             )
-            self._entities += [self._state_publisher, self._truth_publisher]
+            self._entities += [self._state_publisher, self._beacon_publisher, self._truth_publisher]
             # The token last: once peers see us alive, our subscribers already exist.
             self._entities.append(liveliness.declare_token(alive_key(self.swarm, self.robot_id)))
+
+    def _declare_state_subscriber(self, session: zenoh.Session, key: str) -> Any:
+        return session.declare_subscriber(key, self._on_state_sample, allowed_origin=zenoh.Locality.REMOTE)
+
+    def follow(self, robot_ids: Iterable[str] | None) -> None:
+        """Subscribe to the states of ``robot_ids`` only (None: of every robot, as at open).
+
+        Robots out of reach need not be heard every tick: their beacons (every robot hears
+        every beacon) say where they are. Following a few robots instead of the whole swarm
+        cuts what Zenoh sends and delivers to this robot from N - 1 states a tick to its
+        neighbourhood. A robot that stays followed keeps its subscriber; when switching
+        between all and some, the old subscribers go first (a sample matched by both would
+        be taken for a replay), so a state sent at that instant can be missed, as if lost.
+        Call from the tick loop's thread; it calls Zenoh, so never from a callback."""
+        session = self._session
+        if session is None or self._closed:
+            return
+        wanted = None if robot_ids is None else {_checked_name("robot id", r) for r in robot_ids} - {self.robot_id}
+        if wanted == self._followed:
+            return
+        if wanted is None:
+            for subscriber in self._state_subscribers.values():
+                subscriber.undeclare()
+            self._state_subscribers.clear()
+            self._all_states_subscriber = self._declare_state_subscriber(session, all_robots_key(self.swarm, "state"))
+        else:
+            if self._all_states_subscriber is not None:
+                self._all_states_subscriber.undeclare()
+                self._all_states_subscriber = None
+            for robot in sorted(set(self._state_subscribers) - wanted):
+                self._state_subscribers.pop(robot).undeclare()
+            for robot in sorted(wanted - set(self._state_subscribers)):
+                self._state_subscribers[robot] = self._declare_state_subscriber(session, state_key(self.swarm, robot))
+        self._followed = wanted
+
+    @property
+    def followed(self) -> frozenset[str] | None:
+        """Robots whose states we subscribe to (None: every robot)."""
+        return None if self._followed is None else frozenset(self._followed)
 
     def close(self) -> None:
         """Undeclare everything and close the session. Safe to call twice."""
@@ -505,6 +565,8 @@ class Transport:
             except Exception:
                 pass
         self._entities.clear()
+        self._all_states_subscriber = None
+        self._state_subscribers.clear()
         if self._delay_line is not None:
             self._delay_line.stop()
             self._delay_line = None
@@ -523,13 +585,17 @@ class Transport:
 
     # ------------------------------------------------------------- publishing
 
-    def publish_state(self, message: StateMessage) -> None:
-        """Publish this robot's state (never blocks on congestion: drops instead)."""
+    def publish_state(self, message: StateMessage, beacon: bool = False) -> None:
+        """Publish this robot's state (never blocks on congestion: drops instead); with
+        ``beacon``, the same bytes on the beacon key too (every robot hears those)."""
         if self._state_publisher is None:
             raise RuntimeError("transport is not open or has no robot id")
         if message.id != self.robot_id:
             raise ValueError(f"state of {message.id!r} published by robot {self.robot_id!r}")
-        self._state_publisher.put(encode_state(message))
+        payload = encode_state(message)
+        self._state_publisher.put(payload)
+        if beacon:
+            self._beacon_publisher.put(payload)
 
     def publish_truth(self, message: TruthMessage) -> None:
         """Publish this robot's ground-truth pose (simulated backends only)."""
@@ -641,6 +707,7 @@ class Transport:
                 injected_drops=Counter(self._injected)
                 + Counter({"delay_overflow": self._delay_line.overflowed if self._delay_line else 0}),
                 callback_errors=self._callback_errors,
+                duplicates=self._duplicates,
             )
 
     # ------------------------------------------- Zenoh callbacks (Zenoh threads)
@@ -650,9 +717,11 @@ class Transport:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            sender_id = robot_id_from_key(str(sample.key_expr), self.swarm, "state")
+            key = str(sample.key_expr)
+            beacon = key.endswith("/beacon")
+            sender_id = robot_id_from_key(key, self.swarm, "beacon" if beacon else "state")
             if sender_id is None:
-                return  # cannot happen for our key expression; ignore
+                return  # cannot happen for our key expressions; ignore
             verdict = self.fault_layer.decide(sender_id)
             if verdict is not None:
                 with self._lock:
@@ -669,16 +738,21 @@ class Transport:
             if delay_s > 0.0 and self._delay_line is not None:
                 self._delay_line.push(delay_s, sender_id, payload)
             else:
-                self._deliver_state(sender_id, payload)
+                self._deliver_state(sender_id, payload, beacon)
         except Exception:
             self._count_callback_error()
 
-    def _deliver_state(self, sender_id: str, payload: bytes) -> None:
+    def _deliver_state(self, sender_id: str, payload: bytes, beacon: bool = False) -> None:
         try:
             with self._lock:
+                last = self._last_payload.get(sender_id)
+                if last is not None and last[0] == payload and last[1] != beacon:
+                    self._duplicates += 1  # the other key's copy of a state we have
+                    return
                 self._states_received += 1
                 message = self._decoder.decode(sender_id, payload)
                 if message is not None:
+                    self._last_payload[sender_id] = (payload, beacon)
                     self._states[sender_id] = (message, self._clock())
                     if sender_id in self._awaited and message.tick >= self._awaited_tick:
                         self._awaited.discard(sender_id)

@@ -52,19 +52,21 @@ def test_a_lagging_clock_breaks_no_link(tmp_path, offset_s):
         run.start()
         row = run.summary(run.wait_result(DURATION_S + 40))
     _assert_safe(row)
-    # Convergence is not asked of this row by issue 7; see the test below for the 50 ms case.
+    # Convergence is not asked of this row by issue 7; see the test below for a longer lag.
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known liveness gap, measured: r5's states arrive 50 ms late, after r4's and r6's gather "
-    "deadline (40 ms), so they always see it 1 tick old; their links start at d = 4.0 m, and "
-    "the stale-shrunk disk (r/2 - margin - V a h / 2 = 1.965 m) no longer contains them "
-    "(d/2 = 2.0 m): they hold, r5 sits at the symmetric middle, nobody moves. Fix: let a robot "
-    "outside only its stale-shrunk disk step straight toward the estimated midpoint (provably "
-    "inside the true shared disk for steps < 2 (|m^ - q_i| - V a h / 2))"))
-def test_a_50ms_lagging_clock_still_converges(tmp_path):
+    "known liveness gap, measured: r5's clock lags 70 ms, so its states (publish phase -16 ms "
+    "in this scenario) go out 54 ms after the tick starts, after r4's and r6's gather deadline "
+    "(40 ms): they always see it 1 tick old; their links start at d = 4.0 m, and the "
+    "stale-shrunk disk (r/2 - margin - V a h / 2 = 1.965 m) no longer contains them (d/2 = "
+    "2.0 m): they hold, r5 sits at the symmetric middle, nobody moves. (A 50 ms lag no longer "
+    "shows it: the phase brings r5's states in before the deadline.) Fix: let a robot outside "
+    "only its stale-shrunk disk step straight toward the estimated midpoint (provably inside "
+    "the true shared disk for steps < 2 (|m^ - q_i| - V a h / 2))"))
+def test_a_clock_lagging_past_the_gather_deadline_still_converges(tmp_path):
     scenario = _line_scenario(tmp_path)
-    with SwarmRun(tmp_path, scenario, duration_s=DURATION_S, t0_offset_s={"r5": 0.05}) as run:
+    with SwarmRun(tmp_path, scenario, duration_s=DURATION_S, t0_offset_s={"r5": 0.07}) as run:
         run.start()
         row = run.summary(run.wait_result(DURATION_S + 40))
     _assert_safe(row)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from agent.links import initial_pairs, is_connected, link_kept, next_link_set, update_pairs
+from agent.links import initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, update_pairs
 
 RANGE, HYSTERESIS = 4.0, 0.1
 
@@ -94,3 +94,51 @@ def test_connectivity_matches_scipy(seed, robot_count, density):
     graph = coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])), shape=(robot_count, robot_count))
     expected = connected_components(graph, directed=False)[0] == 1
     assert is_connected(pairs, robot_count) == expected
+
+
+@settings(max_examples=2000, deadline=None)
+@given(
+    own=st.tuples(st.floats(-20, 20), st.floats(-20, 20)),
+    other=st.tuples(st.floats(-20, 20), st.floats(-20, 20)),
+    age_s=st.floats(0.0, 5.0),
+    speed_mps=st.floats(0.01, 2.0),
+    # the other robot's motion since it was seen, and both robots' motion until the next update
+    drift=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    own_velocity=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    other_velocity=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    followed=st.booleans(),
+)
+def test_a_robot_not_followed_cannot_come_within_range_before_the_next_update(
+        own, other, age_s, speed_mps, drift, own_velocity, other_velocity, followed):
+    comm_range, update_s = 4.0, 1.2
+
+    def capped(vector, limit):  # a direction of length <= limit
+        vector = np.asarray(vector, dtype=float) * limit
+        norm = np.linalg.norm(vector)
+        return vector if norm <= limit else vector * (limit / norm)
+
+    chosen = robots_to_follow(np.array(own), {"j": (np.array(other), age_s)}, unknown=[], links=frozenset(),
+                              followed=frozenset({"j"}) if followed else frozenset(),
+                              reach_range_m=comm_range, max_speed_mps=speed_mps, update_period_s=update_s)
+    if "j" in chosen:
+        return
+    # j is now anywhere within V age of where it was seen; until the next update (beacon,
+    # delivery and subscription set-up) both move at most V: they never get within r.
+    now_other = np.array(other) + capped(drift, 1.0) * speed_mps * age_s
+    for fraction in np.linspace(0.0, 1.0, 11):
+        t = fraction * update_s
+        a = np.array(own) + capped(own_velocity, 1.0) * speed_mps * t
+        b = now_other + capped(other_velocity, 1.0) * speed_mps * t
+        assert np.linalg.norm(a - b) >= comm_range - 1e-9
+
+
+def test_links_and_robots_never_heard_are_always_followed_and_followed_ones_stay_a_while():
+    own = np.zeros(2)
+    common = dict(reach_range_m=4.0, max_speed_mps=1.0, update_period_s=1.2)
+    far = {"linked": (np.array([30.0, 0.0]), 0.0), "edge": (np.array([6.6, 0.0]), 0.0)}
+    assert robots_to_follow(own, far, unknown=["ghost"], links=frozenset({"linked"}), followed=frozenset(),
+                            **common) == {"linked", "ghost"}  # edge: 6.6 m >= 4 + 2 * 1.2
+    # once followed, edge stays until 4 + 3 * 1.2 = 7.6 m
+    assert "edge" in robots_to_follow(own, far, unknown=[], links=frozenset(), followed=frozenset({"edge"}), **common)
+    far["edge"] = (np.array([7.7, 0.0]), 0.0)
+    assert "edge" not in robots_to_follow(own, far, unknown=[], links=frozenset(), followed=frozenset({"edge"}), **common)

@@ -59,6 +59,8 @@ class FakeTransport:
         self.truths: list[TruthMessage] = []
         self.waits: list[tuple[int, frozenset[str], float]] = []
         self.on_wait: Callable[[int], None] = lambda tick: None
+        self.beacons: list[int] = []  # ticks of the states also sent as beacons
+        self.follows: list[tuple[int, frozenset[str] | None]] = []  # (states published so far, followed)
 
     def put(self, robot: str, tick: int, pos: tuple[float, float], links: Iterable[str] = ()) -> None:
         seq = self.states[robot][0].seq + 1 if robot in self.states else 0
@@ -67,8 +69,13 @@ class FakeTransport:
         self.states[robot] = (message, self.clock())
         self.peers.setdefault(robot, Peer(True))
 
-    def publish_state(self, message: StateMessage) -> None:
+    def publish_state(self, message: StateMessage, beacon: bool = False) -> None:
         self.published.append(message)
+        if beacon:
+            self.beacons.append(message.tick)
+
+    def follow(self, robot_ids: Iterable[str] | None) -> None:
+        self.follows.append((len(self.published), None if robot_ids is None else frozenset(robot_ids)))
 
     def publish_truth(self, message: TruthMessage) -> None:
         self.truths.append(message)
@@ -559,3 +566,37 @@ def test_startup_timeout_is_logged_with_the_peers_never_heard(log_lines):
     assert [report.mode for report in reports] == ["hold"] * 3 + ["run"] * 3
     timeouts = [line for line in log_lines() if line.get("event") == "startup_timeout"]
     assert len(timeouts) == 1 and timeouts[0]["unheard"] == ["ghost"], timeouts
+
+
+def test_hears_everyone_until_it_moves_then_follows_only_robots_within_reach():
+    runtime, transport, clock, _ = make_runtime(make_config(expected_peers=["b", "far", "ghost"], startup_ticks=3))
+    follow(transport, "b", (2.0, 0.0))
+    transport.put("far", 0, (40.0, 0.0))  # heard once (a beacon), never again
+    steps(runtime, clock, range(12))
+    assert runtime.moved
+    # A transport hears every robot from the start; the first change comes after the first move.
+    first_run = next(i for i, m in enumerate(transport.published) if m.mode == "run")
+    assert transport.follows and transport.follows[0][0] > first_run
+    followed = transport.follows[-1][1]
+    # b is linked; ghost was never heard (it could be anywhere); far is 40 m away
+    assert followed == {"b", "ghost"}
+    # far's position ages: at r + V (age + 2 T) > 40 m (age > 33.6 s) it is followed again
+    tick = 12 + int((40.0 - 4.0 - 2 * 1.2) / 0.1) + 2
+    transport.put("b", tick - 1, (2.0, 0.0), links=["a"])
+    steps(runtime, clock, [tick])
+    assert "far" in transport.follows[-1][1]
+
+
+def test_follow_all_never_narrows_what_the_transport_hears():
+    runtime, transport, clock, _ = make_runtime(make_config(follow="all"))
+    follow(transport, "b", (2.0, 0.0))
+    steps(runtime, clock, range(12))
+    assert runtime.moved and transport.follows == []  # a transport hears everyone until told otherwise
+
+
+def test_one_state_in_every_beacon_period_is_also_a_beacon():
+    runtime, transport, clock, _ = make_runtime(make_config(beacon_every_ticks=4))
+    follow(transport, "b", (2.0, 0.0))
+    steps(runtime, clock, range(16))
+    assert len(transport.beacons) == 4
+    assert [b - a for a, b in zip(transport.beacons, transport.beacons[1:])] == [4, 4, 4]

@@ -385,6 +385,33 @@ def test_partition_deaf_to_one_peer(peers) -> None:
     assert "a" in b.request(cmd="alive")["alive"]  # deaf to its states, a stays alive: stale, not dead
 
 
+@pytest.mark.integration
+def test_following_some_robots_hears_only_their_states_and_every_beacon(peers) -> None:
+    swarm = new_swarm()
+    port = free_port()
+    listener = peers(swarm, "l", *listen_on(port))
+    near = peers(swarm, "near", *connect_to(port))
+    far = peers(swarm, "far", *connect_to(port))
+    assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
+    assert listener.request(cmd="follow", ids=["near"])["followed"] == ["near"]
+    time.sleep(0.3)  # the subscription reaches the publishers
+    near.request(cmd="publish", count=20, interval_s=0.01, beacon_every=10)
+    far.request(cmd="publish", count=20, interval_s=0.01, beacon_every=10)
+    assert listener.request(cmd="wait_state", id="near", seq=19, timeout_s=5)["ok"]
+    assert listener.request(cmd="wait_state", id="far", seq=10, timeout_s=5)["ok"]
+    time.sleep(0.2)
+    states = listener.request(cmd="states")["states"]
+    assert states["far"]["seq"] == 10  # only its beacons (seq 0 and 10) reach us
+    stats = listener.request(cmd="stats")
+    # near: 20 states + 2 beacon copies (ignored as duplicates); far: 2 beacons
+    assert stats["accepted"] == 22 and stats["duplicates"] == 2 and not stats["rejections"], stats
+    # Back to everyone: far's states arrive again.
+    assert listener.request(cmd="follow", ids=None)["followed"] is None
+    time.sleep(0.3)
+    far.request(cmd="publish", count=5, interval_s=0.01)
+    assert listener.request(cmd="wait_state", id="far", seq=24, timeout_s=5)["ok"]
+
+
 def publish_until_heard(sender: "Peer", sender_id: str, receiver: "Peer", rounds: int = 5) -> dict:
     """Publish bursts of 10 states at a robot's pace until ``receiver`` holds the last one.
     A token can reach a peer before the subscriber declared with it does, so a first burst

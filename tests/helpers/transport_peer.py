@@ -72,11 +72,15 @@ def handle(transport: Transport, request: dict, next_seq: list[int]) -> dict:
                     t=time.monotonic(), pos=tuple(request.get("pos", (0.01 * seq, 0.0))),
                     heading=0.0, vel=(0.0, 0.0), links=tuple(request.get("links", ())),
                     mode=request.get("mode", "run"),
-                )
+                ),
+                beacon=bool(request.get("beacon_every")) and seq % int(request["beacon_every"]) == 0,
             )
             if interval_s and k + 1 < count:
                 time.sleep(interval_s)
         return {"published": count, "last_seq": next_seq[0] - 1}
+    if cmd == "follow":
+        transport.follow(request["ids"])  # a list, or None for every robot
+        return {"followed": None if transport.followed is None else sorted(transport.followed)}
     if cmd == "publish_raw":
         # Bytes straight onto some robot's state key, bypassing the encoder.
         transport.session.put(state_key(transport.swarm, request["key_id"]), bytes.fromhex(request["hex"]))
@@ -106,7 +110,7 @@ def handle(transport: Transport, request: dict, next_seq: list[int]) -> dict:
         return {
             "received": stats.states_received, "accepted": stats.states_accepted,
             "rejections": dict(stats.rejections), "injected": dict(stats.injected_drops),
-            "callback_errors": stats.callback_errors,
+            "callback_errors": stats.callback_errors, "duplicates": stats.duplicates,
         }
     if cmd == "alive":
         return {"alive": sorted(transport.alive_peers()), "peers": peers_json(transport)}
