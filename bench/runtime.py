@@ -89,7 +89,8 @@ def run_case(count: int, seconds: float, workdir: Path) -> dict:
         others = [e for i, e in enumerate(endpoints) if i != index]
         processes[robot] = subprocess.Popen(
             [*TETHER, "agent", "--scenario", str(late_scenario if robot == late else scenario), "--id", robot, "--swarm", swarm, "--t0", str(t0),
-             "--listen", endpoints[index], "--connect", *others, "--dead-after", "2"],
+             "--listen", endpoints[index], "--connect", *others, "--dead-after", "2",
+             "--log-level", "debug"],  # debug: one gather_miss event per missed gather
             cwd=ROOT, stdout=logs[robot].open("wb"), stderr=subprocess.STDOUT, process_group=0)
 
     try:
@@ -106,7 +107,8 @@ def run_case(count: int, seconds: float, workdir: Path) -> dict:
         cpu = [handle.cpu_percent(None) for handle in handles.values()]
         threads_after = {r: thread_cpu_s(h) for r, h in handles.items()}
         rss = [handle.memory_info().rss / 2**20 for handle in handles.values()]
-        measured_s = time.time() - measure_start
+        measure_end = time.time()
+        measured_s = measure_end - measure_start
         ticks_measured = measured_s / 0.1
         split = {part: statistics.mean(
             (threads_after[r].get(part, 0.0) - threads_before[r].get(part, 0.0)) * 1000 / ticks_measured
@@ -155,6 +157,13 @@ def run_case(count: int, seconds: float, workdir: Path) -> dict:
         stops.append(events[-1])
     ticks = sum(s["ticks"] for s in stops)
     missed = sum(s["gather_misses"] for s in stops)
+    # Sustained: gathers missed inside the measurement window (not start-up, the late
+    # agent's join and kill, or the shutdown, where neighbours go silent on purpose).
+    # A skipped tick (the loop woke a whole tick late) is a missed tick too.
+    missed_in_window = sum(
+        1 if e.get("event") == "gather_miss" else e.get("skipped", 0)
+        for robot in ids[:count] for e in read_events(logs[robot])
+        if e.get("event") in ("gather_miss", "ticks_skipped") and measure_start <= e["ts"] <= measure_end)
     skipped = sum(s["skipped_ticks"] for s in stops)
     return {
         "agents": count,
@@ -163,7 +172,8 @@ def run_case(count: int, seconds: float, workdir: Path) -> dict:
         "latency_p99_ms": max(s["latency_p99_ms"] for s in stops),
         "jitter_p50_ms": statistics.median(s["jitter_p50_ms"] for s in stops),
         "jitter_p99_ms": max(s["jitter_p99_ms"] for s in stops),
-        "gather_missed_pct": round(100.0 * missed / max(ticks, 1), 2),
+        "gather_missed_pct": round(100.0 * missed_in_window / (count * ticks_measured), 2),
+        "gather_missed_run_pct": round(100.0 * missed / max(ticks, 1), 2),
         "skipped_ticks": skipped,
         "cpu_pct_per_agent": round(statistics.mean(cpu), 1),
         "cpu_main_ms_per_tick": round(split["main"], 2),
@@ -179,7 +189,8 @@ def run_case(count: int, seconds: float, workdir: Path) -> dict:
 COLUMNS = [
     ("agents", "agents"), ("latency_p50_ms", "latency p50 [ms]"), ("latency_p99_ms", "latency p99 [ms]"),
     ("jitter_p50_ms", "jitter p50 [ms]"), ("jitter_p99_ms", "jitter p99 [ms]"),
-    ("gather_missed_pct", "gather missed [%]"), ("skipped_ticks", "skipped ticks"),
+    ("gather_missed_pct", "gather missed [%]"), ("gather_missed_run_pct", "gather missed, whole run [%]"),
+    ("skipped_ticks", "skipped ticks"),
     ("cpu_pct_per_agent", "CPU/agent [%]"), ("cpu_main_ms_per_tick", "CPU main [ms/tick]"),
     ("cpu_callbacks_ms_per_tick", "CPU callbacks [ms/tick]"), ("cpu_zenoh_ms_per_tick", "CPU Zenoh [ms/tick]"),
     ("rss_mb_per_agent", "RSS/agent max [MB]"),
@@ -200,9 +211,12 @@ def markdown(rows: list[dict], seconds: float, busy_before_pct: float | None = N
         + f", {seconds:.0f} s per case, 10 Hz ticks, real `tether agent` processes on loopback (explicit endpoints, "
         "full mesh, no multicast). Latency: receive time minus the sender's publish time of fresh states "
         "(same clock). Jitter: how late each tick started. Gather missed: ticks where some linked neighbour's "
-        "tick-k state had not arrived by the 0.4 h deadline. Discovery: a new agent until every other agent "
+        "tick-k state had not arrived by the 0.4 h deadline, plus ticks skipped, in the measurement window (whole run: also "
+        "start-up, the late agent's join and kill, and the shutdown). Discovery: a new agent until every other agent "
         "logged `peer_seen` (tick resolution, 0.1 s). Kill: SIGKILL until every other agent logged `peer_gone` "
-        "(liveliness; `neighbour_dead` follows `dead_after` later). Agents share the bench's session (own "
+        "(liveliness; `neighbour_dead` follows `dead_after` later). As configured from a scenario, agents publish "
+        "at phases spread over 0.48 h before the tick and, once moving, follow only robots within reach "
+        "(the grid contracts under the consensus law, so that set grows during the run). Agents share the bench's session (own "
         "process groups), so the kernel schedules them in one autogroup, as `tether launch` does; with one "
         "session per agent (25 autogroups) 88-92 % of the 25-agent ticks missed the gather. CPU main / callbacks / Zenoh: one agent's "
         "CPU per tick in its tick loop, its other Python threads (Zenoh delivers samples on one) and Zenoh's "
