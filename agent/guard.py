@@ -17,8 +17,13 @@ Links (i, j) (``link_disks``)
 
         centre (q_i + q^_j)/2,  radius max(r/2 - margin, (d^ - V a h)/2) - V a h/2
 
-    which lies inside D* (shrink, don't stop). If that radius is <= 0 or q_i lies outside,
-    robot i holds this tick.
+    which lies inside D* (shrink, don't stop). If q_i lies outside it (a neighbour whose
+    states always arrive a tick late, at d near r), robot i may still step toward q^_j: with
+    w = (q^_j - q_i)/d^ and y = x - q_i, the cone angle(y, w) <= 45 deg (two half-planes
+    through q_i) and the disk on the diameter [q_i, q_i + L w], L = d^ - sqrt(2) V a h, give
+    |x - m|^2 = d^2/4 - y.(q_j - q_i) + |y|^2 <= d^2/4 - (d^ w.y - V a h |y|) + L w.y
+    = d^2/4 - V a h (sqrt(2) w.y - |y|) <= d^2/4 <= rho*^2 (the cone gives sqrt(2) w.y >= |y|):
+    inside D*. If L <= 0, robot i holds this tick.
     Handshake: a link not yet confirmed (j's state does not list i yet) may not be enforced
     by j. Robot i then uses the one-sided disk D(q^_j, r - margin - V (a + 1) h), which keeps
     d < r whatever j does, when q_i is inside it; otherwise the shared disk (best effort: the
@@ -131,12 +136,14 @@ def _unit(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def link_disks(
     views: LocalViews, comm_range: float, margin: float, max_speed: float, tick_s: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One disk per directed link (shared midpoint disk, shrunk by staleness; one-sided disk
-    for links not yet confirmed by the handshake).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """One disk per directed link (shared midpoint disk, shrunk by staleness; the ray set
+    toward the neighbour when the owner lies outside that; one-sided disk for links not yet
+    confirmed by the handshake).
 
-    Returns ``(owner, center (E, 2) [m], radius (E,) [m], hold (E,) bool)``; ``hold`` marks
-    links whose disk does not contain the owner's position (or is empty): the owner holds.
+    Returns ``(owner, center (E, 2) [m], radius (E,) [m], hold (E,) bool, planes)``: ``hold``
+    marks links under which the owner must not move; ``planes`` = (owner, normal, offset) of
+    the ray sets' cone half-planes (normal . x <= offset).
     """
     owner = views.link_owner
     own = views.position[owner]
@@ -147,6 +154,16 @@ def link_disks(
     center = 0.5 * (own + other)
     radius = np.maximum(0.5 * comm_range - margin, 0.5 * (distance - drift)) - 0.5 * drift
     hold = (radius <= 0) | (0.5 * distance > radius)
+    # Outside the shrunk disk: the ray set toward q^_j (module docstring) instead of holding.
+    ray_length = distance - np.sqrt(2.0) * drift
+    ray = hold & (ray_length > 0)
+    _, toward = _unit(other - own)
+    center = np.where(ray[:, None], own + 0.5 * ray_length[:, None] * toward, center)
+    radius = np.where(ray, 0.5 * ray_length, radius)
+    hold = hold & ~ray
+    cone_owner = np.concatenate([owner[ray], owner[ray]])
+    cone_normal = np.concatenate([_rotate(toward[ray], 0.75 * np.pi), _rotate(toward[ray], -0.75 * np.pi)])
+    cone_offset = np.einsum("ij,ij->i", cone_normal, np.concatenate([own[ray], own[ray]]))
     confirmed = views.confirmed()
     if not np.all(confirmed):
         lone_radius = comm_range - margin - max_speed * (age + 1.0) * tick_s
@@ -154,7 +171,9 @@ def link_disks(
         center = np.where(lone[:, None], other, center)
         radius = np.where(lone, lone_radius, radius)
         hold = np.where(lone, False, hold)
-    return owner, center, radius, hold
+        keep = ~np.concatenate([lone[ray], lone[ray]])  # a one-sided disk replaces the ray set
+        cone_owner, cone_normal, cone_offset = cone_owner[keep], cone_normal[keep], cone_offset[keep]
+    return owner, center, radius, hold, (cone_owner, cone_normal, cone_offset)
 
 
 def obstacle_planes(
@@ -203,7 +222,8 @@ def constraints(views: LocalViews, settings: "ControllerSettings") -> Constraint
     """All constraints of every robot of ``views`` for this tick."""
     n = views.robot_count
     v, h, m = settings.max_speed, settings.tick_s, settings.margin
-    disk_owner, disk_center, disk_radius, disk_hold = link_disks(views, settings.comm_range, m, v, h)
+    disk_owner, disk_center, disk_radius, disk_hold, (cone_owner, cone_normal, cone_offset) = link_disks(
+        views, settings.comm_range, m, v, h)
     obstacle_owner, obstacle_normal, obstacle_offset = obstacle_planes(views, settings.robot_radius, m)
     body_owner, body_normal, body_offset, body_hold = body_planes(views, settings.robot_radius, m, v, h)
     hold = np.zeros(n, dtype=bool)
@@ -213,9 +233,9 @@ def constraints(views: LocalViews, settings: "ControllerSettings") -> Constraint
         disk_owner=disk_owner,
         disk_center=disk_center,
         disk_radius=disk_radius,
-        plane_owner=np.concatenate([obstacle_owner, body_owner]),
-        plane_normal=np.concatenate([obstacle_normal, body_normal]),
-        plane_offset=np.concatenate([obstacle_offset, body_offset]),
+        plane_owner=np.concatenate([obstacle_owner, body_owner, cone_owner]),
+        plane_normal=np.concatenate([obstacle_normal, body_normal, cone_normal]),
+        plane_offset=np.concatenate([obstacle_offset, body_offset, cone_offset]),
         hold=hold,
         blocking_owner=np.concatenate([obstacle_owner, body_owner]),
     )

@@ -5,6 +5,7 @@ The full 9-robot rows are in bench/reliability.py.
 """
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -55,22 +56,20 @@ def test_a_lagging_clock_breaks_no_link(tmp_path, offset_s):
     # Convergence is not asked of this row by issue 7; see the test below for a longer lag.
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known liveness gap, measured: r5's clock lags 70 ms, so its states (publish phase -16 ms "
-    "in this scenario) go out 54 ms after the tick starts, after r4's and r6's gather deadline "
-    "(40 ms): they always see it 1 tick old; their links start at d = 4.0 m, and the "
-    "stale-shrunk disk (r/2 - margin - V a h / 2 = 1.965 m) no longer contains them (d/2 = "
-    "2.0 m): they hold, r5 sits at the symmetric middle, nobody moves. (A 50 ms lag no longer "
-    "shows it: the phase brings r5's states in before the deadline.) Fix: let a robot outside "
-    "only its stale-shrunk disk step straight toward the estimated midpoint (provably inside "
-    "the true shared disk for steps < 2 (|m^ - q_i| - V a h / 2))"))
+# Was a known liveness gap (strict xfail until 2026-12-14): r5's clock lags 70 ms, so its
+# states (publish phase -16 ms here) go out 54 ms into the tick, after r4's and r6's gather
+# deadline (40 ms): they always see it 1 tick old. Their links start at d = 4.0 m, and the
+# stale-shrunk disk (r/2 - margin - V a h / 2 = 1.965 m) does not contain them (d/2 = 2.0 m):
+# they held, r5 sat at the symmetric middle, nobody moved. Now a robot outside its shrunk
+# disk steps toward the neighbour inside the ray set (agent/guard.py), provably inside the
+# true shared disk.
 def test_a_clock_lagging_past_the_gather_deadline_still_converges(tmp_path):
     scenario = _line_scenario(tmp_path)
     with SwarmRun(tmp_path, scenario, duration_s=DURATION_S, t0_offset_s={"r5": 0.07}) as run:
         run.start()
         row = run.summary(run.wait_result(DURATION_S + 40))
     _assert_safe(row)
-    assert row["converged"] and row["connected_throughout"], row
+    assert row["converged"] and row["connected_throughout"], json.dumps(row)
 
 
 def test_estop_during_motion_stops_every_robot_within_two_ticks(tmp_path):
@@ -146,5 +145,5 @@ def test_a_router_restart_in_client_mode_breaks_no_link_and_the_swarm_goes_on(tm
     assert row["dead_declared"] == 0, row
     for robot, seen in row["router_events"].items():
         assert seen[:2] == ["isolated", "reconnected"] and "neighbour_dead" not in seen, (robot, seen)
-    assert row["converged"] and row["connected_throughout"], row
+    assert row["converged"] and row["connected_throughout"], json.dumps(row)
     assert row["rendezvous_time_s"] > row["router_killed_robot_s"] + 4.0, row  # it did interrupt the run

@@ -42,7 +42,7 @@ def _link_views(p, q, age=0, confirmed=True) -> LocalViews:
 # ---------------------------------------------------------------- closed forms
 
 def test_link_disk_fresh_is_shared_midpoint_disk():
-    owner, center, radius, hold = guard.link_disks(_link_views((0, 0), (3, 0)), 4.0, 0.01, 1.0, 0.1)
+    owner, center, radius, hold, _ = guard.link_disks(_link_views((0, 0), (3, 0)), 4.0, 0.01, 1.0, 0.1)
     np.testing.assert_allclose(center, [[1.5, 0.0]])
     np.testing.assert_allclose(radius, [2.0 - 0.01])
     assert not hold[0]
@@ -50,35 +50,71 @@ def test_link_disk_fresh_is_shared_midpoint_disk():
 
 def test_link_disk_shrinks_with_age_instead_of_holding():
     # a = 3 ticks, V h = 0.1 m: radius r/2 - margin - V a h / 2.
-    _, center, radius, hold = guard.link_disks(_link_views((0, 0), (3, 0), age=3), 4.0, 0.01, 1.0, 0.1)
+    _, center, radius, hold, _ = guard.link_disks(_link_views((0, 0), (3, 0), age=3), 4.0, 0.01, 1.0, 0.1)
     np.testing.assert_allclose(center, [[1.5, 0.0]])
     np.testing.assert_allclose(radius, [2.0 - 0.01 - 0.15])
     assert not hold[0]
 
 
-def test_link_disk_holds_when_empty_or_own_position_outside():
-    # Own position 1.9 m from the midpoint, shrunk radius 2 - 0.01 - 0.25 = 1.74 -> hold.
-    *_, hold = guard.link_disks(_link_views((0, 0), (3.8, 0), age=5), 4.0, 0.01, 1.0, 0.1)
-    assert hold[0]
-    # Radius <= 0: a very old state.
-    *_, radius, hold = guard.link_disks(_link_views((0, 0), (0.1, 0), age=100), 4.0, 0.01, 1.0, 0.1)
-    assert radius[0] <= 0 and hold[0]
+def test_link_outside_its_shrunk_disk_may_step_toward_the_neighbour():
+    # Own position 1.9 m from the midpoint, shrunk radius 2 - 0.01 - 0.25 = 1.74: outside.
+    # Ray set: disk on [q_i, q_i + L w], L = 3.8 - sqrt(2) 0.5, and the 45-degree cone.
+    _, center, radius, hold, (owner, normal, offset) = guard.link_disks(
+        _link_views((0, 0), (3.8, 0), age=5), 4.0, 0.01, 1.0, 0.1)
+    length = 3.8 - np.sqrt(2) * 0.5
+    np.testing.assert_allclose(center, [[length / 2, 0.0]])
+    np.testing.assert_allclose(radius, [length / 2])
+    assert not hold[0]
+    np.testing.assert_array_equal(owner, [0, 0])
+    np.testing.assert_allclose(normal, [[-np.sqrt(0.5), np.sqrt(0.5)], [-np.sqrt(0.5), -np.sqrt(0.5)]], atol=1e-12)
+    np.testing.assert_allclose(offset, [0.0, 0.0], atol=1e-12)
+
+
+def test_link_disk_holds_when_the_state_is_too_old_for_any_set():
+    # V a h = 10 m > d / sqrt(2): no ray set, the shrunk disk is empty -> hold.
+    _, _, radius, hold, (owner, _, _) = guard.link_disks(_link_views((0, 0), (0.1, 0), age=100), 4.0, 0.01, 1.0, 0.1)
+    assert radius[0] <= 0 and hold[0] and owner.size == 0
+
+
+@settings(max_examples=3000, deadline=None)
+@given(
+    estimate=st.tuples(st.floats(0.5, 4.0), st.floats(-0.5, 0.5)),
+    age=st.integers(1, 20),
+    error=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    sample=st.tuples(st.floats(0, 1), st.floats(-np.pi, np.pi)),
+)
+def test_every_point_of_the_ray_set_is_inside_the_true_shared_disk(estimate, age, error, sample):
+    comm_range, margin, speed, tick = 4.0, 0.01, 1.0, 0.1
+    views = _link_views((0, 0), estimate, age=age)
+    _, center, radius, hold, (_, normal, offset) = guard.link_disks(views, comm_range, margin, speed, tick)
+    if hold[0] or normal.shape[0] == 0:
+        return  # holding, or the plain shrunk disk (covered above)
+    # The true q_j: anywhere within V a h of the estimate.
+    error = np.asarray(error) / max(1.0, float(np.linalg.norm(error)))
+    true_other = np.asarray(estimate) + error * speed * age * tick
+    d = float(np.linalg.norm(true_other))
+    midpoint, rho = true_other / 2, max(comm_range / 2 - margin, d / 2)
+    # A point of the disk (polar sample), kept if inside the cone as well.
+    x = center[0] + radius[0] * np.sqrt(sample[0]) * np.array([np.cos(sample[1]), np.sin(sample[1])])
+    if np.any(normal @ x > offset):
+        return
+    assert np.linalg.norm(x - midpoint) <= rho + 1e-9
 
 
 def test_link_disk_in_band_uses_half_distance():
     # d = 3.99 > r - 2 margin = 3.98: the shared disk grows to d/2 so both stay inside it.
-    _, _, radius, hold = guard.link_disks(_link_views((0, 0), (3.99, 0)), 4.0, 0.01, 1.0, 0.1)
+    _, _, radius, hold, _ = guard.link_disks(_link_views((0, 0), (3.99, 0)), 4.0, 0.01, 1.0, 0.1)
     np.testing.assert_allclose(radius, [3.99 / 2])
     assert not hold[0]
 
 
 def test_unconfirmed_link_uses_one_sided_disk_when_inside_it():
-    _, center, radius, hold = guard.link_disks(_link_views((0, 0), (2, 0), age=1, confirmed=False), 4.0, 0.01, 1.0, 0.1)
+    _, center, radius, hold, _ = guard.link_disks(_link_views((0, 0), (2, 0), age=1, confirmed=False), 4.0, 0.01, 1.0, 0.1)
     np.testing.assert_allclose(center, [[2.0, 0.0]])
     np.testing.assert_allclose(radius, [4.0 - 0.01 - 0.2])
     assert not hold[0]
     # Outside the one-sided disk: best effort with the shared disk.
-    _, center, radius, _ = guard.link_disks(_link_views((0, 0), (3.95, 0), confirmed=False), 4.0, 0.01, 1.0, 0.1)
+    _, center, radius, _, _ = guard.link_disks(_link_views((0, 0), (3.95, 0), confirmed=False), 4.0, 0.01, 1.0, 0.1)
     np.testing.assert_allclose(center, [[1.975, 0.0]])
 
 
@@ -144,9 +180,20 @@ def test_free_robot_moves_as_commanded_and_stay_is_allowed():
     np.testing.assert_allclose(guard.limit_velocity(views, np.zeros((1, 2)), _settings()), 0.0)
 
 
-def test_hold_when_constraint_excludes_current_position():
-    views = _link_views((0, 0), (3.8, 0), age=5)
-    assert np.all(guard.limit_velocity(views, np.array([[0.0, 1.0]]), _settings()) == 0.0)
+def test_outside_its_shrunk_disk_a_robot_only_moves_toward_the_neighbour_within_45_degrees():
+    views = _link_views((0, 0), (3.8, 0), age=5)  # outside the shrunk disk (see above)
+    # away from the neighbour: nothing in the ray set makes progress -> stays
+    assert np.all(guard.limit_velocity(views, np.array([[-1.0, 0.0]]), _settings()) == 0.0)
+    # sideways: slides to the cone's edge, 45 degrees toward the neighbour
+    sideways = guard.limit_velocity(views, np.array([[0.0, 1.0]]), _settings())[0]
+    assert sideways[1] > 0 and sideways[0] >= sideways[1] * (1 - 1e-6)
+    # toward it: the full step
+    np.testing.assert_allclose(guard.limit_velocity(views, np.array([[1.0, 0.0]]), _settings())[0], [1.0, 0.0])
+
+
+def test_hold_when_the_state_is_too_old_for_any_set():
+    views = _link_views((0, 0), (0.1, 0), age=100)
+    assert np.all(guard.limit_velocity(views, np.array([[1.0, 0.0]]), _settings()) == 0.0)
 
 
 def test_slides_along_obstacle_in_line_with_desired_motion():
