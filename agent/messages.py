@@ -105,6 +105,9 @@ class TruthMessage(_WireModel):
     """True position [x, y], metres."""
     heading: _FiniteFloat
     """True heading, radians."""
+    tick: _Int64 | None = None
+    """The tick this pose belongs to (the start of step ``tick``); None: the receiver
+    derives it from ``t`` (which a robot whose clock is off by half a tick defeats)."""
 
 
 class EstopMessage(_WireModel):

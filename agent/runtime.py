@@ -571,7 +571,7 @@ class AgentRuntime:
         whatever its publish phase. Returns the step start [s, robot time]."""
         step_start_robot_s = self.robot_time_s(tick) + self.config.gather_fraction * self.config.tick_s
         self._wait_until(self.wall_time_of(step_start_robot_s - STEP_HANDOVER_S))
-        self._publish_truth(self.robot_time_s(tick))
+        self._publish_truth(tick, self.robot_time_s(tick))
         return step_start_robot_s
 
     def _follow(self, tick: int, position: np.ndarray, states: dict[str, tuple[StateMessage, float]]) -> None:
@@ -600,14 +600,14 @@ class AgentRuntime:
         except Exception:
             self.logger.exception("follow failed", extra={"event": "follow_failed", "fields": {"tick": tick}})
 
-    def _publish_truth(self, robot_t: float) -> None:
+    def _publish_truth(self, tick: int, robot_t: float) -> None:
         truth = getattr(self.hal, "truth", None)
         if truth is None:
             return
         try:
             pose = truth()
             x, y = pose.control_point(self.lookahead_m)  # the law's q_i, as the states carry
-            self.transport.publish_truth(TruthMessage(id=self.robot_id, t=robot_t, pos=(x, y),
+            self.transport.publish_truth(TruthMessage(id=self.robot_id, t=robot_t, tick=tick, pos=(x, y),
                                                       heading=pose.heading_rad))
         except Exception:
             self.logger.exception("truth publish failed", extra={"event": "truth_failed"})

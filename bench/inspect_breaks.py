@@ -37,7 +37,8 @@ def load_mcap(path: Path, tick_s: float, t0: float) -> tuple[dict, dict]:
             if topic.endswith("/truth"):
                 m = json.loads(message.data)
                 m["received_s"] = message.log_time / 1e9
-                truth[int(round((m["t"] - t0) / tick_s))][m["id"]] = m
+                tick = m.get("tick")
+                truth[int(round((m["t"] - t0) / tick_s)) if tick is None else tick][m["id"]] = m
             elif topic.endswith("/state"):
                 m = json.loads(message.data)
                 m["received_s"] = message.log_time / 1e9

@@ -4,9 +4,9 @@ Reads the ``truth`` channels (positions) and ``state`` channels (commanded veloc
 links) written by ``tether monitor --mcap`` and draws Fig. 5-like trajectories and Fig. 7-like
 velocities with ``sim.plots``, exactly as ``tether sim --plot`` does.
 
-Truth ``t`` is the tick's nominal robot time; a state's ``t`` is the sender's clock when it
-published, a little later in the same tick, so each state is filed under the latest truth
-time not after it. A robot that publishes no truth (real hardware, e.g. ``can-odrive``) is
+Truth ``t`` is the tick's nominal robot time; a state is filed under the truth time of its
+tick (truths carry it), or, in recordings without, under the latest truth time not after its
+``t`` (the sender's clock when it published). A robot that publishes no truth (real hardware, e.g. ``can-odrive``) is
 drawn from its states' positions (its own odometry).
 """
 from __future__ import annotations
@@ -37,6 +37,7 @@ def read_recording(path: Path) -> dict:
     velocities: dict[float, dict[str, tuple[float, float]]] = {}
     links: dict[float, dict[str, tuple[str, ...]]] = {}
     ids: list[str] = []
+    time_of_tick: dict[int, float] = {}
     try:
         with path.open("rb") as handle:
             for schema, channel, message in make_reader(handle).iter_messages():
@@ -49,6 +50,8 @@ def read_recording(path: Path) -> dict:
                     ids.append(robot)
                 if schema.name == "tether.Truth":
                     truths.setdefault(t, {})[robot] = tuple(content["pos"])
+                    if content.get("tick") is not None:
+                        time_of_tick.setdefault(int(content["tick"]), t)
                 else:
                     states.append((t, robot, content))
     except FileNotFoundError:
@@ -61,10 +64,12 @@ def read_recording(path: Path) -> dict:
     times = sorted(truths)
     with_truth = {robot for at in truths.values() for robot in at}
     for t, robot, content in states:
-        slot = bisect.bisect_right(times, t + 1e-6) - 1
-        if slot < 0:
-            continue  # before the first truth
-        nominal = times[slot]
+        nominal = time_of_tick.get(content.get("tick"))
+        if nominal is None:
+            slot = bisect.bisect_right(times, t + 1e-6) - 1
+            if slot < 0:
+                continue  # before the first truth
+            nominal = times[slot]
         velocities.setdefault(nominal, {})[robot] = tuple(content["vel"])
         links.setdefault(nominal, {})[robot] = tuple(content["links"])
         if robot not in with_truth:

@@ -217,7 +217,9 @@ class SwarmMonitor:
             self._add_robot(robot)
             if self.recorder:
                 self.recorder.write(key, "tether.Truth", message.model_dump(mode="json"), received_s, message.t)
-            if self.t0 is not None:
+            if message.tick is not None:
+                self._truth_by_tick.setdefault(message.tick, {})[robot] = message.pos
+            elif self.t0 is not None:
                 tick = int(round((message.t - self.t0) / self.tick_s))
                 self._truth_by_tick.setdefault(tick, {})[robot] = message.pos
 

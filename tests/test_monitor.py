@@ -143,3 +143,22 @@ def test_no_isolated_event_before_the_first_session():
     monitor.update(0.0, network_reachable=False)  # start-up: nobody connected yet
     monitor.update(0.1, network_reachable=True)
     assert not [e for e in monitor.events if e["event"] in ("isolated", "reconnected")]
+
+
+def test_a_truth_is_filed_under_the_tick_it_carries_whatever_its_clock_says():
+    # b's clock lags 0.7 tick: by its t its truths would land a tick late and the two robots
+    # would never be observed together; the tick in the message files them right.
+    monitor = make_monitor()
+    for tick in range(10):
+        for robot, x, lag_s in (("a", 0.0, 0.0), ("b", 2.0 - 0.2 * tick, 0.07)):
+            other = "b" if robot == "a" else "a"
+            state = StateMessage(id=robot, seq=tick, tick=tick, t=tick * 0.1 + lag_s, pos=(x, 0.0), heading=0.0,
+                                 vel=(0.0, 0.0), links=(other,))
+            truth = TruthMessage(id=robot, t=tick * 0.1 + lag_s, tick=tick, pos=(x, 0.0), heading=0.0)
+            monitor.ingest("state", f"tether/pair/robot/{robot}/state", encode_state(state), tick * 0.1)
+            monitor.ingest("truth", f"tether/pair/robot/{robot}/truth", encode_truth(truth), tick * 0.1)
+        monitor.update(tick * 0.1)
+    assert monitor.observed_ticks == 10
+    result = monitor.result()
+    assert result["connected_throughout"] is True
+    assert abs(result["final_spread_m"] - 0.1) < 1e-9  # tick 9: b at 0.2 m from a (tick 8's truth: 0.4 m)
