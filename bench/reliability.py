@@ -372,12 +372,14 @@ Measured with `bench/reliability.py --only "kernel loss" --log-dir /tmp/reliabil
 - **E-stop during motion:** the row's converged column means every robot's truth stopped
   moving within 2 ticks of the tick whose e-stop check saw the latch; the note gives the
   measured worst case.
-- **Clock lag:** r5's ticks start 50 ms / 200 ms late (`--t0` shifted). r5's states then
-  always miss the others' 40 ms gather deadline, so they run on 1-tick-old states; at 2 ticks
-  the lagging robot takes the others' 200 ms old states for fresh, which the guard does not
-  budget for. No broken link; convergence is not guaranteed (tests/test_faults_integration.py
-  holds the 50 ms deadlock on 3 robots as a strict xfail, with a proposed fix). Ticks should
-  be numbered from a synchronised clock (DESIGN.md 2).
+- **Clock lag:** r5's ticks start 50 ms / 200 ms late (`--t0` shifted). r5 publishes at phase
+  -0.21 h (paper9-fast's spread), so at 50 ms its states reach the others about 29 ms into
+  their ticks, before the 40 ms gather deadline; at 2 ticks the lagging robot takes the
+  others' 200 ms old states for fresh, which the guard does not budget for. A lag past the
+  deadline used to deadlock a 3-robot line (robots outside their stale-shrunk disks held);
+  they now step toward the neighbour inside the guard's ray set, and
+  tests/test_faults_integration.py asserts that a 70 ms lag converges there. Ticks should be
+  numbered from a synchronised clock (DESIGN.md 2).
 - **SIGKILL/restart:** `connected_throughout` false by design (the killed robot is declared
   dead and its links removed).
 - **Router restart (client mode):** every agent and the monitor are clients of one
