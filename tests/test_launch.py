@@ -1,0 +1,57 @@
+"""Which drive simulators `tether launch` starts for can-odrive robots (sim/launch.py
+``plan_drives``), and what it refuses; the launches themselves run in
+tests/test_integration_launch.py and tests/test_integration_hal.py."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from agent.errors import InputError
+from sim.launch import plan_drives
+from sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+CAN_SCENARIO = ROOT / "scenarios" / "paper3-p3dx-can.toml"
+
+
+def scenario_with_bus(tmp_path: Path, hal_options: str):
+    text = CAN_SCENARIO.read_text()
+    start = text.index("hal_options = {")
+    end = text.index("\n", start)
+    path = tmp_path / "can.toml"
+    path.write_text(text[:start] + f"hal_options = {{ {hal_options} }}" + text[end:])
+    return load_scenario(path)
+
+
+def test_launched_drives_answer_on_the_robots_bus_with_its_node_ids(tmp_path):
+    scenario = scenario_with_bus(tmp_path, 'interface = "udp_multicast", channel = "239.74.163.2", '
+                                           'left_node_id = 4, right_node_id = 5')
+    (plan,) = plan_drives(scenario, start_drives=True)
+    assert plan.robot == "p1"
+    argv = plan.drives_argv
+    assert argv[argv.index("--interface") + 1] == "udp_multicast"
+    assert argv[argv.index("--channel") + 1] == "239.74.163.2"
+    assert argv[argv.index("--nodes") + 1] == "4,5"
+    # a free port, given to both the drives and the agent
+    port = argv[argv.index("--bus-option") + 1]
+    assert port.startswith("port=") and plan.agent_argv == ["--hal-option", f"bus_options.{port}"]
+
+
+def test_no_drives_starts_none_and_keeps_an_explicit_port(tmp_path):
+    scenario = scenario_with_bus(tmp_path, 'interface = "udp_multicast", channel = "239.74.163.2", '
+                                           'bus_options = { port = 43291 }')
+    (plan,) = plan_drives(scenario, start_drives=False)
+    assert plan.drives_argv == [] and plan.agent_argv == []
+
+
+def test_no_drives_on_udp_multicast_without_a_port_is_refused_naming_the_robot(tmp_path):
+    scenario = scenario_with_bus(tmp_path, 'interface = "udp_multicast", channel = "239.74.163.2"')
+    with pytest.raises(InputError, match=r"robots\[0\] \(p1\): --no-drives needs an explicit"):
+        plan_drives(scenario, start_drives=False)
+
+
+def test_a_virtual_bus_cannot_reach_launched_drives(tmp_path):
+    scenario = scenario_with_bus(tmp_path, 'interface = "virtual", channel = "bus0"')
+    with pytest.raises(InputError, match="virtual"):
+        plan_drives(scenario, start_drives=True)
