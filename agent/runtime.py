@@ -477,7 +477,7 @@ class AgentRuntime:
         self.velocity = velocity
         if float(np.linalg.norm(velocity)) > 0.0:
             self.moved = True
-        self._follow(tick, position, states)
+        self._follow(tick, position, states, to_hear)
         self.stats.ticks += 1
         self.stats.loop_time_s.append(max(self.clock() - woke, 0.0))
         return TickReport(tick, mode, (float(velocity[0]), float(velocity[1])), links, missing, stale,
@@ -574,15 +574,16 @@ class AgentRuntime:
         self._publish_truth(tick, self.robot_time_s(tick))
         return step_start_robot_s
 
-    def _follow(self, tick: int, position: np.ndarray, states: dict[str, tuple[StateMessage, float]]) -> None:
+    def _follow(self, tick: int, position: np.ndarray, states: dict[str, tuple[StateMessage, float]],
+                peers: set[str]) -> None:
         """Hear, from the next tick on, the robots that may come within reach (all of them
-        before the first move, or with ``follow = "all"``); the rest by their beacons."""
+        before the first move, or with ``follow = "all"``); the rest by their beacons.
+        ``peers``: the robots alive or expected this tick."""
         if self.config.follow == "all" or not self.moved:
             wanted: frozenset[str] | None = None
         else:
             tick_s = self.config.tick_s
             known = {j: (np.asarray(m.pos, dtype=float), (tick - m.tick) * tick_s) for j, (m, _) in states.items()}
-            peers = self.transport.alive_peers() | set(self.config.expected_peers)
             wanted = robots_to_follow(
                 position, known, unknown=[j for j in peers if j not in known], links=self.links,
                 followed=self._followed or frozenset(),

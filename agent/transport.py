@@ -426,9 +426,8 @@ class Transport:
         self._state_publisher: Any = None
         self._beacon_publisher: Any = None
         self._truth_publisher: Any = None
-        # Whose states we subscribe to: None = every robot (one wildcard subscriber),
-        # else one subscriber per followed robot (see follow()).
-        self._followed: set[str] | None = None
+        # Whose states we subscribe to: the wildcard subscriber (every robot), or one
+        # subscriber per followed robot (see follow()).
         self._all_states_subscriber: Any = None
         self._state_subscribers: dict[str, Any] = {}
         self._estop_publisher: Any = None
@@ -531,7 +530,7 @@ class Transport:
         if session is None or self._closed:
             return
         wanted = None if robot_ids is None else {_checked_name("robot id", r) for r in robot_ids} - {self.robot_id}
-        if wanted == self._followed:
+        if wanted == self.followed:
             return
         if wanted is None:
             for subscriber in self._state_subscribers.values():
@@ -546,12 +545,11 @@ class Transport:
                 self._state_subscribers.pop(robot).undeclare()
             for robot in sorted(wanted - set(self._state_subscribers)):
                 self._state_subscribers[robot] = self._declare_state_subscriber(session, state_key(self.swarm, robot))
-        self._followed = wanted
 
     @property
     def followed(self) -> frozenset[str] | None:
         """Robots whose states we subscribe to (None: every robot)."""
-        return None if self._followed is None else frozenset(self._followed)
+        return None if self._all_states_subscriber is not None else frozenset(self._state_subscribers)
 
     def close(self) -> None:
         """Undeclare everything and close the session. Safe to call twice."""
