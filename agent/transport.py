@@ -367,8 +367,8 @@ class TransportStatistics:
     callback_errors: int
     """Unexpected exceptions caught in Zenoh callbacks (a bug if not 0)."""
     duplicates: int
-    """A state heard on both keys of a robot (its state and its beacon): the second copy is
-    ignored, not rejected. (A copy on the same key is a replay: rejected, ``old_seq``.)"""
+    """Beacons of robots whose states we hear anyway: ignored, not decoded (a beacon can come
+    after the robot's next state, and would be taken for a replay, ``old_seq``)."""
 
 
 # ----------------------------------------------------------------------- transport
@@ -409,7 +409,6 @@ class Transport:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._states: dict[str, tuple[StateMessage, float]] = {}
-        self._last_payload: dict[str, tuple[bytes, bool]] = {}  # per robot: last accepted, via beacon
         self._duplicates = 0
         self._awaited: set[str] = set()  # robots a gather waits for (wait_for_states)
         self._awaited_tick = 0
@@ -430,6 +429,10 @@ class Transport:
         # subscriber per followed robot (see follow()).
         self._all_states_subscriber: Any = None
         self._state_subscribers: dict[str, Any] = {}
+        # Key expressions of the state and beacon subscribers not undeclared: a sample the
+        # Zenoh thread queued for a subscriber just before it went is dropped, not delivered
+        # twice (its replacement may deliver the same state: taken for a replay, old_seq).
+        self._live_subscriptions: set[str] = set()
         self._estop_publisher: Any = None
         self._delay_line: _DelayLine | None = None
         self._closed = False
@@ -514,7 +517,13 @@ class Transport:
             self._entities.append(liveliness.declare_token(alive_key(self.swarm, self.robot_id)))
 
     def _declare_state_subscriber(self, session: zenoh.Session, key: str) -> Any:
-        return session.declare_subscriber(key, self._on_state_sample, allowed_origin=zenoh.Locality.REMOTE)
+        self._live_subscriptions.add(key)
+        return session.declare_subscriber(key, lambda sample: self._on_state_sample(sample, key),
+                                          allowed_origin=zenoh.Locality.REMOTE)
+
+    def _undeclare_state_subscriber(self, subscriber: Any) -> None:
+        self._live_subscriptions.discard(str(subscriber.key_expr))
+        subscriber.undeclare()
 
     def follow(self, robot_ids: Iterable[str] | None) -> None:
         """Subscribe to the states of ``robot_ids`` only (None: of every robot, as at open).
@@ -534,15 +543,15 @@ class Transport:
             return
         if wanted is None:
             for subscriber in self._state_subscribers.values():
-                subscriber.undeclare()
+                self._undeclare_state_subscriber(subscriber)
             self._state_subscribers.clear()
             self._all_states_subscriber = self._declare_state_subscriber(session, all_robots_key(self.swarm, "state"))
         else:
             if self._all_states_subscriber is not None:
-                self._all_states_subscriber.undeclare()
+                self._undeclare_state_subscriber(self._all_states_subscriber)
                 self._all_states_subscriber = None
             for robot in sorted(set(self._state_subscribers) - wanted):
-                self._state_subscribers.pop(robot).undeclare()
+                self._undeclare_state_subscriber(self._state_subscribers.pop(robot))
             for robot in sorted(wanted - set(self._state_subscribers)):
                 self._state_subscribers[robot] = self._declare_state_subscriber(session, state_key(self.swarm, robot))
 
@@ -565,6 +574,7 @@ class Transport:
         self._entities.clear()
         self._all_states_subscriber = None
         self._state_subscribers.clear()
+        self._live_subscriptions.clear()
         if self._delay_line is not None:
             self._delay_line.stop()
             self._delay_line = None
@@ -711,15 +721,21 @@ class Transport:
     # ------------------------------------------- Zenoh callbacks (Zenoh threads)
     # Rules: no Zenoh calls, no blocking, no exception escapes.
 
-    def _on_state_sample(self, sample: zenoh.Sample) -> None:
+    def _on_state_sample(self, sample: zenoh.Sample, subscription: str) -> None:
         try:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
+            if sample.kind != zenoh.SampleKind.PUT or subscription not in self._live_subscriptions:
+                return  # a sample queued for a subscriber that is gone
             key = str(sample.key_expr)
             beacon = key.endswith("/beacon")
             sender_id = robot_id_from_key(key, self.swarm, "beacon" if beacon else "state")
             if sender_id is None:
                 return  # cannot happen for our key expressions; ignore
+            if beacon and (self._all_states_subscriber is not None or sender_id in self._state_subscribers):
+                # We hear this robot's states: its beacon is a copy (and, on its own callback
+                # thread, may even come after the next state).
+                with self._lock:
+                    self._duplicates += 1
+                return
             verdict = self.fault_layer.decide(sender_id)
             if verdict is not None:
                 with self._lock:
@@ -736,21 +752,16 @@ class Transport:
             if delay_s > 0.0 and self._delay_line is not None:
                 self._delay_line.push(delay_s, sender_id, payload)
             else:
-                self._deliver_state(sender_id, payload, beacon)
+                self._deliver_state(sender_id, payload)
         except Exception:
             self._count_callback_error()
 
-    def _deliver_state(self, sender_id: str, payload: bytes, beacon: bool = False) -> None:
+    def _deliver_state(self, sender_id: str, payload: bytes) -> None:
         try:
             with self._lock:
-                last = self._last_payload.get(sender_id)
-                if last is not None and last[0] == payload and last[1] != beacon:
-                    self._duplicates += 1  # the other key's copy of a state we have
-                    return
                 self._states_received += 1
                 message = self._decoder.decode(sender_id, payload)
                 if message is not None:
-                    self._last_payload[sender_id] = (payload, beacon)
                     self._states[sender_id] = (message, self._clock())
                     if sender_id in self._awaited and message.tick >= self._awaited_tick:
                         self._awaited.discard(sender_id)
