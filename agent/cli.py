@@ -63,6 +63,7 @@ ZENOH_FLAGS = {
     "config_file": "--zenoh-config",
     "lease_s": "--lease",
     "access_control": "--access-control",
+    "datagrams": "--datagram-listen/--datagram-peers",
 }
 
 
@@ -114,6 +115,10 @@ def zenoh_options(args: argparse.Namespace) -> dict[str, Any]:
         given["lease_s"] = args.lease
     if getattr(args, "access_control", None) is not None:
         given["access_control"] = args.access_control
+    if getattr(args, "datagram_peers", None) and not getattr(args, "datagram_listen", None):
+        raise InputError("--datagram-peers needs --datagram-listen HOST:PORT")
+    if getattr(args, "datagram_listen", None):
+        given["datagrams"] = {"listen": args.datagram_listen, "peers": tuple(args.datagram_peers)}
     return given
 
 
@@ -243,6 +248,12 @@ def _agent(parser: argparse.ArgumentParser) -> None:
         parser, mode_help="Zenoh mode (default: the config's, or peer); client: through the router(s) of --connect",
         scouting_help="find peers by UDP multicast (default: the config's; for --scenario, on unless "
                       "--connect or --listen is given)")
+    group = parser.add_argument_group("datagram states (docs/design.md, Links)")
+    group.add_argument("--datagram-listen", metavar="HOST:PORT",
+                       help="receive states and beacons as UDP datagrams here instead of over Zenoh "
+                            "(default: the config's [transport.datagrams], else Zenoh)")
+    group.add_argument("--datagram-peers", nargs="+", default=[], metavar="HOST:PORT",
+                       help="every other node's datagram address (robots and monitor), with --datagram-listen")
 
 
 def add_trust_arguments(parser: argparse.ArgumentParser, *, key_help: str, signs: bool = True) -> None:

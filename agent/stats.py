@@ -90,6 +90,7 @@ def transport_counters(transport: Any) -> dict[str, Any]:
         "callback_errors": s.callback_errors,
         "estop_rejected": dict(getattr(s, "estop_rejected", {}) or {}),
         "tokens_ignored": getattr(s, "tokens_ignored", 0),
+        **({"datagrams": dict(s.datagrams)} if getattr(s, "datagrams", None) else {}),
     }
 
 

@@ -8,7 +8,8 @@ prints the summary).
 Every agent is a real ``tether agent --scenario FILE --id ID`` process; they meet over Zenoh
 on loopback. By default each process listens on its own 127.0.0.1 TCP port and connects to
 all the others, with multicast scouting off, so concurrent launches on one host never hear each
-other (``--multicast`` uses scouting instead). All agents share one ``t0`` (a few seconds
+other, and the agents send their states to each other as UDP datagrams on the same port
+numbers (``--multicast`` uses scouting instead, and states over Zenoh). All agents share one ``t0`` (a few seconds
 ahead, so discovery completes before tick 0) and one time scale.
 
 The launcher waits until the monitor reports rendezvous (or the scenario's duration in robot
@@ -41,7 +42,7 @@ from agent.transport.zenoh_config import swarm_endpoints
 from sim.processes import (
     Child,
     ProcessGroup,
-    free_ports,
+    free_dual_ports,
     free_udp_port,
     last_event,
     read_events,
@@ -192,11 +193,12 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
     duration_wall_s = scenario.sim.duration / settings.time_scale
     timeout_s = settings.timeout_s if settings.timeout_s is not None else duration_wall_s + startup_s + 30.0
 
-    # TCP alone: loopback loses nothing, so states never wait behind a retransmission, TCP
-    # costs Zenoh half the CPU of QUIC (docs/benchmarks.md) and a killed agent's socket closes
-    # at once. Lossy radio links add a QUIC link per pair (swarm_endpoints; docs/design.md,
-    # Wire format), as the network-namespace tests do.
-    endpoints = [swarm_endpoints("127.0.0.1", port)[0] for port in free_ports(len(ids) + 1)]
+    # One TCP link per pair for Zenoh (a killed agent's socket closes at once) and, on the
+    # same port number, a UDP socket per agent for datagram states: a lost state stays lost
+    # instead of holding back the next ones (docs/design.md, Links). The last port is the
+    # monitor's (Zenoh only: it reads the states published there).
+    ports = free_dual_ports(len(ids) + 1)
+    endpoints = [swarm_endpoints("127.0.0.1", port)[0] for port in ports]
     common = ["--swarm", swarm, "--t0", str(t0)]
     fleet = None if settings.insecure else make_run_fleet(workdir / "keys", ids)
     if fleet is not None and settings.show_progress:
@@ -215,7 +217,11 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
         if settings.multicast:
             return []
         others = [endpoint for i, endpoint in enumerate(endpoints) if i != index]
-        return ["--listen", endpoints[index], "--connect", *others]
+        zenoh = ["--listen", endpoints[index], "--connect", *others]
+        if index == len(ids):  # the monitor
+            return zenoh
+        peers = [f"127.0.0.1:{port}" for i, port in enumerate(ports[:len(ids)]) if i != index]
+        return [*zenoh, "--datagram-listen", f"127.0.0.1:{ports[index]}", *(["--datagram-peers", *peers] if peers else [])]
 
     group = ProcessGroup()
     agents: list[Child] = []

@@ -1,7 +1,8 @@
 """Issue 12's attacks, run as an attacker would, against real agent processes.
 
 The attacker (``python -m sim.lab.attacker``) is a plain Zenoh peer holding no key of the
-fleet, connected to every agent's port (SwarmRun's extra node). Each attack worked against
+fleet, connected to every agent's port (SwarmRun's extra node), and sending every forged state
+to every agent's datagram port too (the agents hear states as datagrams, as in `tether launch`). Each attack worked against
 the agents before identity (signed states, beacons and e-stops verified against the fleet
 roster), session epochs, liveness from signed states and the e-stop latch query:
 
@@ -52,7 +53,9 @@ def start_attacker(run: SwarmRun, attacks: str, seconds: float, *options: str) -
     """The attacker process on the run's ``attacker`` node: it listens on its own port (every
     agent connects to it, as to any peer) and connects to every agent's."""
     process = subprocess.Popen([sys.executable, "-m", "sim.lab.attacker", attacks, "--swarm", run.swarm,
-                                "--seconds", str(seconds), *options, *run.network("attacker")],
+                                "--seconds", str(seconds), *options, *run.network("attacker"),
+                                *(["--datagram-peers", *run.datagram_addresses.values()]
+                                  if run.datagram_addresses else [])],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert process.stdout.readline().strip() == "OPEN", process.stderr.read()
     return process
@@ -206,6 +209,7 @@ def test_forged_states_of_a_robot_change_nothing(tmp_path, attack, reasons):
     print(json.dumps({"attack": attack, "sent": sent["sent"], "rendezvous_time_s": row["rendezvous_time_s"],
                       "rejected": row["rejected"]}))
     assert sent["sent"].get(attack, 0) > 20, sent
+    assert sent["sent"].get(f"{attack}_datagrams", 0) > 20, sent  # the agents hear states as datagrams
     assert_safe_and_met(row)
     for robot in ("r4", "r6"):  # the victim's neighbours heard every forgery and counted it
         for reason in reasons:

@@ -28,6 +28,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from agent.ranges import bounded
+from agent.transport.datagrams import DatagramConfig
 from agent.transport.faults import FaultConfig
 
 CONFIG_ENV = "TETHER_ZENOH_CONFIG"
@@ -125,6 +126,9 @@ class TransportConfig(BaseModel):
     """Extra Zenoh settings, key path -> JSON value, e.g. ``{"transport/unicast/lowlatency": true}``."""
     faults: FaultConfig = FaultConfig()
     """Deliberate degradation of received states (off by default)."""
+    datagrams: DatagramConfig | None = None
+    """States and beacons as UDP datagrams to these peers instead of Zenoh samples
+    (agent.transport.datagrams: a lost state stays lost). None: over Zenoh."""
 
     @field_validator("connect", "listen")
     @classmethod

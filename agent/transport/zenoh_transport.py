@@ -21,14 +21,18 @@ an ``atexit`` hook does not help).
 """
 from __future__ import annotations
 
+import dataclasses
+import re
 import time
+from collections import Counter
 from typing import Any, Callable, Collection, Iterable
 
 import zenoh
 
 from agent.identity import Trust
-from agent.messages import MAX_PAYLOAD_BYTES, StateDecoder, StateMessage, TruthMessage, encode_estop, encode_state, encode_truth
-from agent.transport.base import TransportBase
+from agent.messages import MAX_PAYLOAD_BYTES, ROBOT_ID_PATTERN, StateDecoder, StateMessage, TruthMessage, encode_estop, encode_state, encode_truth
+from agent.transport.base import TransportBase, TransportStatistics
+from agent.transport.datagrams import DatagramLink, decode_frame, encode_frame
 from agent.transport.faults import DelayLine, FaultLayer
 from agent.transport.keys import (
     all_robots_key,
@@ -43,6 +47,9 @@ from agent.transport.keys import (
 )
 from agent.transport.observer import MAX_OBSERVED_PAYLOAD_BYTES, OBSERVED_TOPICS, Observation, ObservedTopic
 from agent.transport.zenoh_config import TransportConfig, build_zenoh_config
+
+
+_ROBOT_ID = re.compile(ROBOT_ID_PATTERN)
 
 
 class _LatchQueries:
@@ -138,6 +145,11 @@ class Transport(_LatchQueries, TransportBase):
         # twice (its replacement may deliver the same state: taken for a replay, old_seq).
         self._live_subscriptions: set[str] = set()
         self._delay_line: DelayLine | None = None
+        # Datagram states (config.datagrams; agents only): states and beacons arrive on
+        # this UDP link instead of Zenoh subscribers; follow() then only filters them.
+        self._datagrams: DatagramLink | None = None
+        self._datagram_followed: frozenset[str] | None = None
+        self._datagram_counts: Counter[str] = Counter()
         self._closed = False
 
     # -------------------------------------------------------------- lifecycle
@@ -160,6 +172,9 @@ class Transport(_LatchQueries, TransportBase):
             else:
                 # Only once the session is open (close() stops it), before what feeds it.
                 self._delay_line = DelayLine(self._receive_state)
+                if self.config.datagrams is not None and self.robot_id is not None:
+                    self._datagrams = DatagramLink(self.config.datagrams, self._on_datagram)
+                    self._datagrams.open()
                 self._declare(session)
         except BaseException:
             self.close()
@@ -168,9 +183,10 @@ class Transport(_LatchQueries, TransportBase):
     def _declare(self, session: zenoh.Session) -> None:
         liveliness = session.liveliness()
         # Subscribers first, so nothing published right after open() is missed locally.
-        self._all_states_subscriber = self._declare_state_subscriber(session, all_robots_key(self.swarm, "state"))
-        if self.robot_id is not None:
-            self._entities.append(self._declare_state_subscriber(session, all_robots_key(self.swarm, "beacon")))
+        if self._datagrams is None:
+            self._all_states_subscriber = self._declare_state_subscriber(session, all_robots_key(self.swarm, "state"))
+            if self.robot_id is not None:
+                self._entities.append(self._declare_state_subscriber(session, all_robots_key(self.swarm, "beacon")))
         self._entities.append(liveliness.declare_subscriber(
             all_robots_key(self.swarm, "alive"), self._on_liveliness_sample, history=True))
         self._entities.append(session.declare_subscriber(
@@ -236,6 +252,9 @@ class Transport(_LatchQueries, TransportBase):
         wanted = None if robot_ids is None else {checked_key_chunk("robot id", r) for r in robot_ids} - {self.robot_id}
         if wanted == self.followed:
             return
+        if self._datagrams is not None:  # every peer sends us every state: only filter
+            self._datagram_followed = None if wanted is None else frozenset(wanted)
+            return
         if wanted is None:
             for subscriber in self._state_subscribers.values():
                 self._undeclare_state_subscriber(subscriber)
@@ -253,11 +272,16 @@ class Transport(_LatchQueries, TransportBase):
     @property
     def followed(self) -> frozenset[str] | None:
         """Robots whose states we subscribe to (None: every robot, and an observer)."""
+        if self._datagrams is not None:
+            return self._datagram_followed
         if self._all_states_subscriber is not None or self.is_observer:
             return None
         return frozenset(self._state_subscribers)
 
     def _hears_states_of(self, sender_id: str) -> bool:
+        if self._datagrams is not None:
+            followed = self._datagram_followed
+            return followed is None or sender_id in followed
         return self._all_states_subscriber is not None or sender_id in self._state_subscribers
 
     def close(self) -> None:
@@ -275,6 +299,9 @@ class Transport(_LatchQueries, TransportBase):
         self._all_states_subscriber = None
         self._state_subscribers.clear()
         self._live_subscriptions.clear()
+        if self._datagrams is not None:
+            self._datagrams.close()
+            self._datagrams = None
         if self._delay_line is not None:
             self._delay_line.stop()
             self._delay_line = None
@@ -313,7 +340,9 @@ class Transport(_LatchQueries, TransportBase):
             raise RuntimeError("transport is not open or has no robot id")
         self._check_publishable("state", message.id)
         payload = self._seal(self._state_key(message.id), encode_state(message))  # a beacon is signed as the state
-        self._state_publisher.put(payload)
+        if self._datagrams is not None:
+            self._datagrams.send(encode_frame(self.swarm, message.id, beacon, payload))
+        self._state_publisher.put(payload)  # on Zenoh too, for the monitor and tools
         if beacon:
             self._beacon_publisher.put(payload)
 
@@ -361,14 +390,54 @@ class Transport(_LatchQueries, TransportBase):
                 payload = b"\x00" * (self._decoder.max_payload_bytes + 1)
             else:
                 payload = payload_zbytes.to_bytes()
-            delay_s = self.fault_layer.added_delay_s
-            if delay_s > 0.0 and self._delay_line is not None:
-                if self._delay_line.push(delay_s, sender_id, payload):
-                    self._count_injected("delay_overflow")
-            else:
-                self._receive_state(sender_id, payload)
+            self._deliver_state(sender_id, payload)
         except Exception:
             self._count_callback_error()
+
+    def _deliver_state(self, sender_id: str, payload: bytes) -> None:
+        """Hand an admitted state to the decoder, now or after the fault layer's delay."""
+        delay_s = self.fault_layer.added_delay_s
+        if delay_s > 0.0 and self._delay_line is not None:
+            if self._delay_line.push(delay_s, sender_id, payload):
+                self._count_injected("delay_overflow")
+        else:
+            self._receive_state(sender_id, payload)
+
+    def _on_datagram(self, data: bytes) -> None:
+        # On the datagram link's receive thread. A frame names its sender; its envelope is
+        # signed for that sender's state key, so the decoder checks the frame's claim.
+        try:
+            frame = decode_frame(data)
+            verdict = None
+            if frame is None or not _ROBOT_ID.fullmatch(frame.robot_id):
+                verdict = "malformed"
+            elif frame.swarm != self.swarm:
+                verdict = "other_swarm"
+            elif frame.robot_id == self.robot_id:
+                verdict = "own"
+            elif not frame.beacon and not self._hears_states_of(frame.robot_id):
+                verdict = "not_followed"  # a robot out of reach: its beacon tick will come
+            if verdict is not None:
+                with self._lock:
+                    self._datagram_counts[verdict] += 1
+                return
+            if not self._admit_state(frame.robot_id, beacon=False):
+                return
+            self._deliver_state(frame.robot_id, frame.payload)
+        except Exception:
+            self._count_callback_error()
+
+    def statistics(self) -> TransportStatistics:
+        """All receive counters (a snapshot), the datagram link's included."""
+        statistics = super().statistics()
+        datagrams = self._datagrams
+        if datagrams is None and not self._datagram_counts:
+            return statistics
+        with self._lock:
+            counts = +self._datagram_counts
+        if datagrams is not None:
+            counts.update(datagrams.counters())
+        return dataclasses.replace(statistics, datagrams=counts)
 
     def _on_liveliness_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh aggregates tokens per key: one PUT when the first token of a key appears,

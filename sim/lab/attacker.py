@@ -20,6 +20,10 @@ attacks (comma-separated), each the way issue 12 found it working against ``teth
 - ``garbage``: random bytes on the victim's state key and on the e-stop key is NOT sent
   (a garbled e-stop is a stop: that only makes robots safer).
 
+With ``--datagram-peers HOST:PORT...`` (agents that hear states as UDP datagrams,
+agent.transport.datagrams) every forged state and beacon also goes to each of those
+addresses as a datagram frame naming the robot it claims to be.
+
 It never holds a key of the fleet. Prints one JSON line on exit: what it sent, by attack.
 """
 from __future__ import annotations
@@ -28,6 +32,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -99,6 +104,10 @@ class Attacker:
         self.prefix = f"tether/{swarm}"
         self.state_key = f"{self.prefix}/robot/{victim}/state"
         self.estop_key = f"{self.prefix}/estop"
+        from agent.transport.datagrams import parse_address
+
+        self.datagram_peers = [parse_address(a) for a in args.datagram_peers]
+        self.datagram_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     def listen(self) -> None:
         def on_state(sample: Any) -> None:
@@ -125,6 +134,14 @@ class Attacker:
     def put(self, key: str, payload: bytes, what: str) -> None:
         self.session.put(key, payload)
         self.sent[what] += 1
+        parts = key.split("/")
+        if self.datagram_peers and len(parts) == 5 and parts[2] == "robot" and parts[4] in ("state", "beacon"):
+            from agent.transport.datagrams import encode_frame
+
+            frame = encode_frame(self.swarm, parts[3], parts[4] == "beacon", payload)
+            for address in self.datagram_peers:
+                self.datagram_socket.sendto(frame, address)
+            self.sent[f"{what}_datagrams"] += len(self.datagram_peers)
 
     # ------------------------------------------------------------------ one round each
 
@@ -216,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", nargs="+", default=[])
     parser.add_argument("--listen", nargs="+", default=[])
     parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--datagram-peers", nargs="+", default=[], metavar="HOST:PORT",
+                        help="also send forged states and beacons there as datagram frames")
     args = parser.parse_args(argv)
     attacks = [a for a in args.attacks.split(",") if a]
     unknown = sorted(set(attacks) - set(ATTACKS))

@@ -6,9 +6,10 @@ tests and ``bench/reliability.py``: on loopback, or each process in its own netw
         run.start()
         row = run.summary(run.wait_result(timeout_s=60))
 
-Every process gets explicit endpoints (listen on its own, connect to every other; TCP, or
-TCP plus QUIC with ``links="tcp+quic"``, agent.transport.zenoh_config.swarm_endpoints), so
-concurrent runs never hear each other. The processes are the launcher's
+Every process gets explicit endpoints (listen on its own, connect to every other), so
+concurrent runs never hear each other: Zenoh over TCP and the agents' states as UDP datagrams
+on the same port numbers (``links="tcp+datagrams"``, as `tether launch`), TCP alone
+(``"tcp"``), or TCP plus QUIC (``"tcp+quic"``, agent.transport.zenoh_config.swarm_endpoints). The processes are the launcher's
 :class:`sim.processes.ProcessGroup` (own process group each, one log file each, SIGTERM then
 SIGKILL). Metrics are the monitor's (ground truth, docs/design.md, Result metrics) plus what
 every agent logged (``link_broken`` events, ``stopped`` counters).
@@ -29,7 +30,7 @@ from sim.lab import REPO_ROOT
 from agent.transport.zenoh_config import swarm_endpoints
 from sim.processes import Child, ProcessGroup, free_dual_ports, free_ports, free_udp_port, read_events, tether_command, wait_for_banner
 
-LINKS = ("tcp", "tcp+quic")
+LINKS = ("tcp+datagrams", "tcp", "tcp+quic")
 """The links a run's nodes open per pair (:attr:`SwarmRun.links`)."""
 
 TETHER = tether_command()
@@ -103,14 +104,16 @@ class SwarmRun:
                  extra_nodes: Sequence[str] = (), mcap: Path | None = None,
                  monitor_args: Sequence[str] = (), config_overrides: dict[str, Any] | None = None,
                  t0_offset_s: dict[str, float] | None = None, router: str | None = None,
-                 insecure: bool = False, links: str = "tcp") -> None:
+                 insecure: bool = False, links: str = "tcp+datagrams") -> None:
         from agent.scenario import load_scenario
 
         if links not in LINKS:
             raise ValueError(f"links must be one of {', '.join(LINKS)}, got {links!r}")
         self.links = links
-        """``tcp``: one TCP link per pair (as `tether launch`); ``tcp+quic``: also a QUIC link
-        whose datagrams carry states and beacons (agent.transport.zenoh_config.swarm_endpoints)."""
+        """``tcp+datagrams``: one TCP link per pair for Zenoh, states and beacons as UDP
+        datagrams between the agents (as `tether launch`); ``tcp``: everything on TCP;
+        ``tcp+quic``: also a QUIC link whose datagrams carry states and beacons
+        (agent.transport.zenoh_config.swarm_endpoints)."""
 
         self.workdir = Path(workdir).resolve()
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -151,6 +154,10 @@ class SwarmRun:
         """Each node's TCP endpoint: enough for a tool (observer, e-stop, attacker) to join."""
         self.best_effort_endpoints = {n: pair[1] for n, pair in pairs.items()} if links == "tcp+quic" else {}
         """Each node's QUIC endpoint, whose datagrams carry states and beacons (``tcp+quic``)."""
+        self.datagram_addresses = ({r: pairs[r][0].split("/", 1)[1] for r in self.ids}
+                                   if links == "tcp+datagrams" else {})
+        """Each robot's ``HOST:PORT`` for datagram states (``tcp+datagrams``): its TCP
+        endpoint's number, on UDP."""
         self.fleet = None
         """Keys of the run (agent.identity.make_fleet: one per robot, ``operator``, the
         roster) in ``workdir/keys``, as `tether launch` makes them; None with ``insecure``."""
@@ -185,6 +192,13 @@ class SwarmRun:
 
         others = [e for n in self.endpoints if n != name and (connect_to is None or n in connect_to) for e in own(n)]
         return ["--listen", *own(name), "--connect", *others]
+
+    def datagram_args(self, robot: str) -> list[str]:
+        """``--datagram-listen``/``--datagram-peers`` of ``robot`` (empty without datagrams)."""
+        if robot not in self.datagram_addresses:
+            return []
+        peers = [a for r, a in self.datagram_addresses.items() if r != robot]
+        return ["--datagram-listen", self.datagram_addresses[robot], *(["--datagram-peers", *peers] if peers else [])]
 
     def _prefix(self, node: str) -> list[str]:
         return [] if self.lab is None else self.lab.exec_prefix(node)
@@ -230,7 +244,11 @@ class SwarmRun:
             self.scenario, robot, swarm=self.swarm, t0=self.t0, time_scale=self.time_scale,
             listen=tuple(network[1 if "--listen" in network else 0:split]), connect=tuple(connect if connect is not None else network[split + 1:]),
             start_position=tuple(position) if position is not None else None, dead_after_s=self.dead_after_s)
-        data = _deep_update(config.model_dump(mode="json"), json.loads(json.dumps(self.config_overrides or {})))
+        data = config.model_dump(mode="json")
+        if robot in self.datagram_addresses:
+            data["transport"]["datagrams"] = {"listen": self.datagram_addresses[robot],
+                                              "peers": [a for r, a in self.datagram_addresses.items() if r != robot]}
+        data = _deep_update(data, json.loads(json.dumps(self.config_overrides or {})))
         data["trust"] = ({"insecure": True} if self.fleet is None else
                          {"key": str(self.fleet.key(robot)), "roster": str(self.fleet.roster)})
         path = self.workdir / f"{robot}.toml"
@@ -249,7 +267,8 @@ class SwarmRun:
         argv = [*TETHER, "agent", "--scenario", str(self.scenario_path), "--id", robot,
                 "--swarm", self.swarm, "--t0", str(self.t0 + self.t0_offset_s.get(robot, 0.0)),
                 "--time-scale", str(self.time_scale), *self.trust_args(robot),
-                *self.network(robot), *self.agent_args.get(robot, ()), *self.agent_args.get("*", ()), *extra]
+                *self.network(robot), *self.datagram_args(robot),
+                *self.agent_args.get(robot, ()), *self.agent_args.get("*", ()), *extra]
         if self.dead_after_s is not None:
             argv += ["--dead-after", str(self.dead_after_s)]
         return self._start(log_name or robot, robot, argv)

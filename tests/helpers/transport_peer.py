@@ -21,6 +21,7 @@ import time
 
 from agent.messages import StateMessage, TruthMessage
 from agent.transport import FaultConfig, Observation, Transport, TransportConfig, state_key
+from agent.transport.datagrams import DatagramConfig
 
 
 def parse_args() -> argparse.Namespace:
@@ -37,6 +38,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lease", type=float, default=None, help="link lease, seconds")
     parser.add_argument("--observe", action="store_true", help="observer mode (no --id)")
+    parser.add_argument("--datagram-listen", default=None, help="HOST:PORT: states as datagrams")
+    parser.add_argument("--datagram-peer", action="append", default=[], help="HOST:PORT (repeatable)")
     return parser.parse_args()
 
 
@@ -144,6 +147,7 @@ def handle(transport: Transport, request: dict, next_seq: list[int], observed: l
             "received": stats.states_received, "accepted": stats.states_accepted,
             "rejections": dict(stats.rejections), "injected": dict(stats.injected_drops),
             "callback_errors": stats.callback_errors, "duplicates": stats.duplicates,
+            "datagrams": dict(stats.datagrams),
         }
     if cmd == "alive":
         return {"alive": sorted(transport.alive_peers()), "peers": peers_json(transport)}
@@ -190,6 +194,8 @@ def main() -> int:
         lease_s=args.lease,
         faults=FaultConfig(drop_probability=args.drop, added_delay_s=args.delay,
                            deaf_to=frozenset(args.deaf_to), seed=args.seed),
+        datagrams=None if args.datagram_listen is None else DatagramConfig(listen=args.datagram_listen,
+                                                                           peers=tuple(args.datagram_peer)),
     )
     observed: list[Observation] = []  # list.append is atomic: safe from Zenoh's threads
     observe = observed.append if args.observe else None

@@ -1,0 +1,218 @@
+"""Datagram states (agent/transport/datagrams.py): frames, the UDP link on real sockets, and
+two real Transport processes whose states travel as datagrams (tests/helpers/transport_peer.py)."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from agent.messages import StateMessage, encode_state
+from agent.transport.datagrams import (
+    MAGIC,
+    DatagramConfig,
+    DatagramLink,
+    decode_frame,
+    encode_frame,
+    parse_address,
+)
+from test_transport import connect_to, free_port, listen_on, new_swarm, peers  # noqa: F401 - peers: the fixture
+
+names = st.text(st.characters(min_codepoint=33, max_codepoint=126), min_size=1, max_size=255)
+
+
+# ------------------------------------------------------------------ frames
+
+
+@given(swarm=names, robot=names, beacon=st.booleans(), payload=st.binary(max_size=2048))
+def test_a_frame_round_trips(swarm: str, robot: str, beacon: bool, payload: bytes) -> None:
+    frame = decode_frame(encode_frame(swarm, robot, beacon, payload))
+    assert frame is not None
+    assert (frame.swarm, frame.robot_id, frame.beacon, frame.payload) == (swarm, robot, beacon, payload)
+
+
+@given(st.binary(max_size=600))
+def test_decoding_any_bytes_never_raises(data: bytes) -> None:
+    frame = decode_frame(data)
+    assert frame is None or encode_frame(frame.swarm, frame.robot_id, frame.beacon, frame.payload) == data
+
+
+def test_what_is_not_a_frame_is_refused() -> None:
+    good = encode_frame("s", "r1", False, b"payload")
+    assert decode_frame(good) is not None
+    assert decode_frame(b"tds2" + good[4:]) is None  # another magic
+    assert decode_frame(good[:4] + b"\x02" + good[5:]) is None  # an unknown flag
+    assert decode_frame(good[:8]) is None  # cut inside the robot id
+    assert decode_frame(MAGIC + bytes((0, 0, 1)) + b"r") is None  # empty swarm
+    assert decode_frame(MAGIC + bytes((0, 1)) + b"\xff" + bytes((1,)) + b"r") is None  # not ASCII
+    with pytest.raises(ValueError, match="at most 255 bytes"):
+        encode_frame("s" * 256, "r1", False, b"")
+
+
+def test_addresses_are_checked_with_the_allowed_form() -> None:
+    assert parse_address("10.0.0.2:7447") == ("10.0.0.2", 7447)
+    assert parse_address("[::1]:9") == ("::1", 9)
+    assert parse_address("agent-r1:7450") == ("agent-r1", 7450)
+    for bad in ("10.0.0.2", "host:99999", "tcp/10.0.0.1:7447", ":7447", "a b:1"):
+        with pytest.raises(ValueError, match="datagram address"):
+            parse_address(bad)
+    with pytest.raises(ValidationError, match="peers lists an address twice"):
+        DatagramConfig(listen="127.0.0.1:0", peers=("127.0.0.1:9", "127.0.0.1:9"))
+    with pytest.raises(ValidationError, match="HOST:PORT"):
+        DatagramConfig(listen="127.0.0.1")
+
+
+# ------------------------------------------------------------------ the link, real sockets
+
+
+def open_link(peers: tuple[str, ...] = ()) -> tuple[DatagramLink, list[bytes], threading.Event]:
+    received: list[bytes] = []
+    arrived = threading.Event()
+
+    def on_datagram(data: bytes) -> None:
+        received.append(data)
+        arrived.set()
+
+    link = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=peers), on_datagram)
+    link.open()
+    return link, received, arrived
+
+
+def test_a_link_sends_to_every_peer_and_hands_on_what_it_receives() -> None:
+    first, first_received, first_arrived = open_link()
+    second, second_received, second_arrived = open_link()
+    port_1, port_2 = first.local_address[1], second.local_address[1]
+    sender = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=(f"127.0.0.1:{port_1}", f"localhost:{port_2}")),
+                          lambda data: None)
+    sender.open()
+    try:
+        sender.send(b"hello")
+        assert first_arrived.wait(2.0) and second_arrived.wait(2.0)
+        assert first_received == second_received == [b"hello"]
+        assert sender.counters()["sent"] == 2 and first.counters()["received"] == 1
+    finally:
+        for link in (first, second, sender):
+            link.close()
+            link.close()  # twice is safe
+
+
+def test_the_largest_datagram_arrives_whole_and_a_longer_send_is_counted_failed() -> None:
+    link, received, arrived = open_link()
+    sender = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=(f"127.0.0.1:{link.local_address[1]}",)),
+                          lambda data: None)
+    sender.open()
+    try:
+        sender.send(b"x" * 70_000)  # longer than UDP allows
+        assert sender.counters()["send_failed"] == 1
+        largest = b"y" * 65_507  # IPv4's largest UDP payload
+        sender.send(largest)
+        assert arrived.wait(2.0) and received == [largest]
+    finally:
+        link.close()
+        sender.close()
+
+
+def test_a_peer_name_that_does_not_resolve_is_counted_and_sending_goes_on() -> None:
+    target, received, arrived = open_link()
+    link = DatagramLink(DatagramConfig(listen="127.0.0.1:0",
+                                       peers=("no-such-host.invalid:9", f"127.0.0.1:{target.local_address[1]}")),
+                        lambda data: None)
+    link.open()
+    try:
+        assert link.counters()["unresolved"] == 1
+        link.send(b"x")
+        assert arrived.wait(2.0) and received == [b"x"]
+    finally:
+        link.close()
+        target.close()
+
+
+def test_a_taken_listen_address_fails_to_open() -> None:
+    link, _, _ = open_link()
+    try:
+        taken = DatagramLink(DatagramConfig(listen=f"127.0.0.1:{link.local_address[1]}"), lambda data: None)
+        with pytest.raises(OSError):
+            taken.open()
+        taken.close()
+    finally:
+        link.close()
+
+
+# ------------------------------------------------------------------ two transports
+
+
+def udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.integration
+def test_states_travel_as_datagrams_and_following_filters_them(peers) -> None:
+    swarm = new_swarm()
+    port = free_port()
+    udp = {name: udp_port() for name in ("l", "near", "far")}
+
+    def datagram_options(name: str) -> list[str]:
+        options = ["--datagram-listen", f"127.0.0.1:{udp[name]}"]
+        for other, other_port in udp.items():
+            if other != name:
+                options += ["--datagram-peer", f"127.0.0.1:{other_port}"]
+        return options
+
+    listener = peers(swarm, "l", *listen_on(port), *datagram_options("l"))
+    near = peers(swarm, "near", *connect_to(port), *datagram_options("near"))
+    far = peers(swarm, "far", *connect_to(port), *datagram_options("far"))
+    assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
+    assert listener.request(cmd="follow", ids=["near"])["followed"] == ["near"]
+    near.request(cmd="publish", count=20, interval_s=0.01, beacon_every=10)
+    far.request(cmd="publish", count=20, interval_s=0.01, beacon_every=10)
+    assert listener.request(cmd="wait_state", id="near", seq=19, timeout_s=5)["ok"]
+    assert listener.request(cmd="wait_state", id="far", seq=10, timeout_s=5)["ok"]
+    time.sleep(0.2)
+    assert listener.request(cmd="states")["states"]["far"]["seq"] == 10  # its beacon ticks only
+    stats = listener.request(cmd="stats")
+    # near: 20 states (2 of them on beacon ticks, not copies: one datagram a tick); far: 2
+    # beacons decoded, 18 states not followed and not decoded. Nothing from Zenoh samples.
+    assert stats["accepted"] == stats["received"] == 22 and not stats["rejections"], stats
+    assert stats["datagrams"]["received"] == 40 and stats["datagrams"]["not_followed"] == 18, stats
+    assert stats["duplicates"] == 0 and stats["callback_errors"] == 0
+    assert near.request(cmd="stats")["datagrams"]["sent"] == 40  # 20 states to each of 2 peers
+    # A frame that lies: another swarm, a robot id that is not one, garbage; then one
+    # robot's state in a frame naming another (the decoder's id check holds).
+    state = StateMessage(id="near", seq=99, tick=99, t=time.monotonic(), pos=(0.0, 0.0), heading=0.0,
+                         vel=(0.0, 0.0))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+        for frame in (encode_frame("other", "near", False, encode_state(state)),
+                      encode_frame(swarm, "bad/id", False, encode_state(state)), b"\x00garbage",
+                      encode_frame(swarm, "near", True, encode_state(state.model_copy(update={"id": "far"})))):
+            attacker.sendto(frame, ("127.0.0.1", udp["l"]))
+    time.sleep(0.3)
+    stats = listener.request(cmd="stats")
+    assert stats["datagrams"]["other_swarm"] == 1 and stats["datagrams"]["malformed"] == 2, stats
+    assert stats["rejections"] == {"id_mismatch": 1} and stats["callback_errors"] == 0, stats
+
+
+@pytest.mark.integration
+def test_a_transport_whose_datagram_address_is_taken_fails_to_open_cleanly() -> None:
+    import subprocess
+    import sys
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        taken = holder.getsockname()[1]
+        script = (
+            "import json\nfrom agent.transport import Transport, TransportConfig\n"
+            "from agent.transport.datagrams import DatagramConfig\n"
+            f"config = TransportConfig(listen=('tcp/127.0.0.1:{free_port()}',), multicast_scouting=False,"
+            f" datagrams=DatagramConfig(listen='127.0.0.1:{taken}'))\n"
+            "transport = Transport(config, 's', 'r1')\n"
+            "try:\n    transport.open()\n    print('opened')\n"
+            "except OSError as error:\n    print('OSError', error.errno)\n"
+            "transport.close()\n")
+        result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.stdout.startswith("OSError"), (result.stdout, result.stderr[-1000:])
