@@ -68,10 +68,11 @@ def thread_cpu_s(process: psutil.Process) -> dict[str, float]:
 ZENOH_THREADS = {"rx", "tx", "net", "acc", "app"}
 
 
-LINKS = ("tcp", "tcp+quic")
-"""``tcp``: one TCP link per pair, everything on it (as `tether launch`); ``tcp+quic``: also a
-QUIC link whose datagrams carry states (agent.transport.zenoh_config.swarm_endpoints, the
-lossy-radio links)."""
+LINKS = ("tcp+datagrams", "tcp", "tcp+quic")
+"""``tcp+datagrams``: one TCP link per pair for Zenoh, states and beacons as UDP datagrams on
+the same port numbers (agent.transport.datagrams; as `tether launch`); ``tcp``: everything on
+TCP; ``tcp+quic``: also a QUIC link whose datagrams carry states
+(agent.transport.zenoh_config.swarm_endpoints)."""
 LEASE_S = 3.0
 """Zenoh lease of the agents with ``tcp+quic`` [s]: a killed agent's QUIC link closes no
 socket, so it is gone when its lease runs out (TCP alone: at once)."""
@@ -84,10 +85,12 @@ def link_endpoints(link: str, count: int) -> list[tuple[str, ...]]:
 
     if link == "tcp":
         return [(f"tcp/127.0.0.1:{p}",) for p in free_ports(count)]
+    if link == "tcp+datagrams":
+        return [(f"tcp/127.0.0.1:{p}",) for p in free_dual_ports(count)]
     return [swarm_endpoints("127.0.0.1", p) for p in free_dual_ports(count)]
 
 
-def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, link: str = "tcp") -> dict:
+def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, link: str = "tcp+datagrams") -> dict:
     # The first ``count`` agents run the grid of ``count`` (they expect each other at start-up);
     # the last one joins late (discovery) from the grid of ``count + 1`` and is killed.
     scenario = workdir / f"bench{count}.toml"
@@ -114,11 +117,16 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
         robot = ids[index]
         logs[robot] = workdir / f"{swarm}-{robot}.log"
         others = [e for i, pair in enumerate(endpoints) if i != index for e in pair]
+        datagrams = []
+        if link == "tcp+datagrams":  # every agent of the case is every other's peer
+            addresses = [pair[0].split("/", 1)[1] for pair in endpoints]
+            datagrams = ["--datagram-listen", addresses[index], "--datagram-peers",
+                         *[a for i, a in enumerate(addresses) if i != index]]
         processes[robot] = group.start(robot, [
             *TETHER, "agent", "--scenario", str(late_scenario if robot == late else scenario), "--id", robot, "--swarm", swarm, "--t0", str(t0),
             "--listen", *endpoints[index], "--connect", *others, "--dead-after", "2",
             *(["--lease", str(LEASE_S)] if link == "tcp+quic" else []),
-            *trust(robot),
+            *trust(robot), *datagrams,
             "--log-level", "debug"], logs[robot]).process  # debug: one gather_miss event per missed gather
 
     try:
@@ -234,7 +242,7 @@ def markdown(rows: list[dict], seconds: float, busy_before_pct: float | None = N
         f"Measured by `bench/runtime.py` on {platform.machine()} with {cpu_count} CPU(s)"
         + (f" ({busy_before_pct:.0f} % busy in the 3 s before the first case)" if busy_before_pct is not None else "")
         + f", {seconds:.0f} s per case, 10 Hz ticks, real `tether agent` processes on loopback (explicit endpoints, "
-        "full mesh, no multicast). Latency: receive time minus the sender's publish time of fresh states "
+        "full mesh, no multicast; link `tcp+datagrams`: states as UDP datagrams to every other agent, as `tether launch`). Latency: receive time minus the sender's publish time of fresh states "
         "(same clock). Jitter: how late each tick started. Gather missed: ticks where some linked neighbour's "
         "tick-k state had not arrived by the 0.4 h deadline, plus ticks skipped, in the measurement window (whole run: also "
         "start-up, the late agent's join and kill, and the shutdown). Discovery: a new agent until every other agent "
@@ -244,8 +252,8 @@ def markdown(rows: list[dict], seconds: float, busy_before_pct: float | None = N
         "(the grid contracts under the consensus law, so that set grows during the run). Agents share the bench's session (own "
         "process groups), so the kernel schedules them in one autogroup, as `tether launch` does; with one "
         "session per agent (25 autogroups) 88-92 % of the 25-agent ticks missed the gather. CPU main / callbacks / Zenoh: one agent's "
-        "CPU per tick in its tick loop, its other Python threads (Zenoh delivers samples on one) and Zenoh's "
-        "Rust threads (psutil per thread, mean over agents). Signing on: every state, beacon and truth signed "
+        "CPU per tick in its tick loop, its other Python threads (Zenoh delivers samples on one; the datagram "
+        "receiver is one) and Zenoh's Rust threads (psutil per thread, mean over agents). Signing on: every state, beacon and truth signed "
         "(Ed25519, PyNaCl) and every received one verified against the case's roster, as `tether launch` runs; "
         "off: `--insecure`. Latency and jitter p99: the worst agent's. "
         "Targets: latency p99 < 5 ms and jitter p99 < 5 ms at 9 agents, 25 agents with < 1 % missed ticks, "
@@ -277,9 +285,10 @@ def main() -> int:
     parser.add_argument("--keep-logs", type=Path, metavar="DIR", help="write the agents' logs here (default: a temporary directory)")
     parser.add_argument("--signing", nargs="+", choices=["on", "off"], default=["on"],
                         help="sign and verify every message (on, as tether launch), --insecure (off), or both rows")
-    parser.add_argument("--link", nargs="+", choices=LINKS, default=["tcp"],
-                        help="links between the agents: tcp (as tether launch) or tcp+quic (states as QUIC "
-                             "datagrams, the lossy-radio links); both: one row each")
+    parser.add_argument("--link", nargs="+", choices=LINKS, default=["tcp+datagrams"],
+                        help="links between the agents: tcp+datagrams (Zenoh on TCP, states as UDP datagrams, as "
+                             "tether launch), tcp (everything on Zenoh's TCP) or tcp+quic (states as QUIC datagrams); "
+                             "several: one row each")
     parser.add_argument("--write-docs", action="store_true", help="update docs/benchmarks.md")
     args = parser.parse_args()
     rows = []
