@@ -1,7 +1,8 @@
 """Simulator speed vs swarm size: steps per second of ``sim.world.World.step`` for
 N = 10, 100, 1000, 10000 robots scattered so each has about 6 neighbours.
 
-    .venv/bin/python bench/sim_scale.py [--sizes 10,100,1000,10000] [--seconds 3] [--write docs/benchmarks.md]
+    .venv/bin/python bench/sim_scale.py [--sizes 10,100,1000,10000] [--seconds 3] [--variants paper:off,fast:off,fast:on]
+        [--write docs/benchmarks.md]
 
 Prints a table; with --write, replaces its section of docs/benchmarks.md.
 Steps per second are per second of this process's CPU time (one core; on a shared machine
@@ -86,14 +87,20 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10,100,1000,10000")
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per row [s]")
+    parser.add_argument("--variants", default="paper:off,fast:off,fast:on",
+                        help="comma-separated law:guard rows to measure (guard on or off)")
     parser.add_argument("--write", type=Path, help="replace this benchmark's section of a markdown file")
     args = parser.parse_args()
     sizes = [int(size) for size in args.sizes.split(",")]
     base = ControllerSettings(law="paper", k=3.0, gain=5.0, max_speed=1.0, comm_range=COMM_RANGE_M,
                               hysteresis=0.05, tick_s=0.1, margin=0.01, max_accel=2.0)
-    variants = [("paper", False), ("fast", False)]
-    if importlib.util.find_spec("agent.guard") is not None:
-        variants.append(("fast", True))
+    variants = []
+    for variant in args.variants.split(","):
+        law, _, guard = variant.partition(":")
+        if guard not in ("on", "off"):
+            parser.error(f"--variants: {variant!r} is not law:on or law:off")
+        if guard == "off" or importlib.util.find_spec("agent.guard") is not None:
+            variants.append((law, guard == "on"))
     rows = []
     with Progress(console=Console(stderr=True), transient=True) as progress:
         task = progress.add_task("measuring", total=len(sizes) * len(variants))
