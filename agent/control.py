@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.views import LocalViews, segment_sum
+from agent.views import LocalViews, dot_rows, norm_rows, scale_rows, segment_sum, take_rows
 
 # Constraint values are clamped to this before taking logs: a robot on or beyond a
 # constraint boundary (possible only without the guard, in sampled time) sees a huge but
@@ -66,10 +66,10 @@ class PotentialTerms:
 def potential_terms(views: LocalViews, comm_range: float, k: float) -> PotentialTerms:
     """gamma, beta, alpha, log G and log D of eqs. (5)-(11) for every robot of ``views``."""
     n = views.robot_count
-    link_offset = views.position[views.link_owner] - views.link_position
-    obstacle_offset = views.position[views.obstacle_owner] - views.obstacle_center
-    link_distance_sq = np.einsum("ij,ij->i", link_offset, link_offset)
-    obstacle_distance_sq = np.einsum("ij,ij->i", obstacle_offset, obstacle_offset)
+    link_offset = take_rows(views.position, views.link_owner) - views.link_position
+    obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
+    link_distance_sq = dot_rows(link_offset, link_offset)
+    obstacle_distance_sq = dot_rows(obstacle_offset, obstacle_offset)
     gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n)
     beta = np.maximum(0.5 * (comm_range**2 - link_distance_sq), SMALLEST_CONSTRAINT)
     alpha = np.maximum(0.5 * (obstacle_distance_sq - views.obstacle_radius**2), SMALLEST_CONSTRAINT)
@@ -111,8 +111,8 @@ def law_coefficients(terms: PotentialTerms, views: LocalViews, k: float) -> LawC
     """nu, pi and delta of eqs. (13)-(15) in the scaled form above."""
     nu_times_g = np.exp(terms.log_g - (1.0 + 1.0 / k) * terms.log_d)
     gamma_over_k = terms.gamma / k
-    pi_over_g = 1.0 + gamma_over_k[views.link_owner] / terms.beta
-    delta_over_g = gamma_over_k[views.obstacle_owner] / terms.alpha
+    pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
+    delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
     return LawCoefficients(nu_times_g, pi_over_g, delta_over_g)
 
 
@@ -121,7 +121,7 @@ def link_weights(views: LocalViews, comm_range: float, k: float) -> np.ndarray:
     is sum_j w_ij (q_i - q_j), so -dphi_i/dq_i points at the w-weighted centroid of the
     neighbours (stretched links weigh more)."""
     terms = potential_terms(views, comm_range, k)
-    return 1.0 + (terms.gamma / k)[views.link_owner] / terms.beta
+    return 1.0 + take_rows(terms.gamma / k, views.link_owner) / terms.beta
 
 
 def log_scaled_gradient(views: LocalViews, comm_range: float, k: float) -> tuple[np.ndarray, np.ndarray]:
@@ -142,11 +142,11 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     terms = potential_terms(views, comm_range, k)
     gamma_over_k = terms.gamma / k
     n = views.robot_count
-    pi_over_g = 1.0 + gamma_over_k[views.link_owner] / terms.beta
-    delta_over_g = gamma_over_k[views.obstacle_owner] / terms.alpha
-    pull = segment_sum(views.link_owner, pi_over_g[:, None] * terms.link_offset, n)
+    pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
+    delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
+    pull = segment_sum(views.link_owner, scale_rows(pi_over_g, terms.link_offset), n)
     if views.obstacle_owner.size:
-        pull = pull - segment_sum(views.obstacle_owner, delta_over_g[:, None] * terms.obstacle_offset, n)
+        pull = pull - segment_sum(views.obstacle_owner, scale_rows(delta_over_g, terms.obstacle_offset), n)
     if of_log:
         with np.errstate(divide="ignore"):
             return terms.log_g - terms.log_d - np.log(terms.gamma), pull, pi_over_g
@@ -176,9 +176,9 @@ def descent_direction(views: LocalViews, comm_range: float, k: float) -> np.ndar
 def cap_speed(velocity: np.ndarray, max_speed: float) -> np.ndarray:
     """Scale each row of ``velocity`` (N, 2) [m/s] down to at most ``max_speed``, keeping
     its direction (so a descent direction of phi stays one)."""
-    speed = np.linalg.norm(velocity, axis=1)
+    speed = norm_rows(velocity)
     scale = np.where(speed > max_speed, max_speed / np.maximum(speed, 1e-300), 1.0)
-    return velocity * scale[:, None]
+    return scale_rows(scale, velocity)
 
 
 def body_views(views: LocalViews, contact_distance: float) -> LocalViews:
@@ -196,11 +196,11 @@ def body_views(views: LocalViews, contact_distance: float) -> LocalViews:
     if contact_distance <= 0 or views.link_owner.size == 0:
         return views
     count = np.bincount(views.link_owner, minlength=views.robot_count) + 1
-    diameter = contact_distance * np.maximum(1.0, CLUSTER_PACKING * np.sqrt(count))[views.link_owner]
-    offset = views.position[views.link_owner] - views.link_position
-    distance = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+    diameter = contact_distance * take_rows(np.maximum(1.0, CLUSTER_PACKING * np.sqrt(count)), views.link_owner)
+    offset = take_rows(views.position, views.link_owner) - views.link_position
+    distance = norm_rows(offset)
     shift = np.minimum(diameter, distance) / np.where(distance > 0, distance, 1.0)
-    return replace(views, link_position=views.link_position + shift[:, None] * offset)
+    return replace(views, link_position=views.link_position + scale_rows(shift, offset))
 
 
 # ---------------------------------------------------------------- bounded acceleration
@@ -224,9 +224,9 @@ def brake(velocity: np.ndarray, max_accel: float, tick_s: float) -> np.ndarray:
     a h, direction kept, zero once below (zero without an acceleration limit)."""
     if not math.isfinite(max_accel):
         return np.zeros_like(velocity)
-    speed = np.sqrt(np.einsum("ij,ij->i", velocity, velocity))
+    speed = norm_rows(velocity)
     factor = np.maximum(1.0 - max_accel * tick_s / np.where(speed > 0, speed, 1.0), 0.0)
-    return velocity * np.where(speed > 0, factor, 0.0)[:, None]
+    return scale_rows(np.where(speed > 0, factor, 0.0), velocity)
 
 
 def stopping_speed(distance: np.ndarray, max_accel: float, tick_s: float) -> np.ndarray:
@@ -247,7 +247,7 @@ def accelerate_toward(velocity: np.ndarray, target: np.ndarray, max_accel: float
     if not math.isfinite(max_accel):
         return target
     change = target - velocity
-    size = np.sqrt(np.einsum("ij,ij->i", change, change))
+    size = norm_rows(change)
     limit = max_accel * tick_s
     scale = np.where(size > limit, limit / np.maximum(size, 1e-300), 1.0)
-    return velocity + change * scale[:, None]
+    return velocity + scale_rows(scale, change)

@@ -137,7 +137,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews
+from agent.views import LocalViews, dot_rows, norm_rows, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -158,34 +158,39 @@ _SQRT2 = math.sqrt(2.0)
 
 
 def _norm(vectors: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("ij,ij->i", vectors, vectors))
+    return norm_rows(vectors)
 
 
 def stale_estimate(known: np.ndarray, velocity: np.ndarray | None, age: np.ndarray, max_speed: float,
-                   max_accel: float, tick_s: float) -> tuple[np.ndarray, np.ndarray]:
+                   max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where a robot whose state ``age`` ticks old said ``known`` (E, 2) [m] and ``velocity``
     (E, 2) [m/s] can be now: (centre (E, 2), radius (E,) [m]). Always within V a h of the
     state; with an acceleration limit, every command since changed by at most a h per tick
     from the last (or the robot stopped at once, an e-stop), so it lies in the hull of the
     segment [q^, q^ + a h v^] and the disk D(q^ + a h v^, a h^2 a (a + 1) / 2): within
-    a h |v^| / 2 + a h^2 a (a + 1) / 2 of q^ + a h v^ / 2. The smaller of the two."""
+    a h |v^| / 2 + a h^2 a (a + 1) / 2 of q^ + a h v^ / 2. The smaller of the two.
+    ``speed``: |velocity| (E,) [m/s] when the caller has it already."""
     drift = max_speed * age * tick_s
     if velocity is None or not math.isfinite(max_accel):
         return known, drift
     travel = age * tick_s
-    capsule = 0.5 * travel * _norm(velocity) + 0.5 * max_accel * tick_s * tick_s * age * (age + 1.0)
+    capsule = 0.5 * travel * (_norm(velocity) if speed is None else speed) \
+        + 0.5 * max_accel * tick_s * tick_s * age * (age + 1.0)
     better = capsule < drift
-    centre = np.where(better[:, None], known + 0.5 * travel[:, None] * velocity, known)
+    moved = np.flatnonzero(better)
+    centre = known.copy()
+    if moved.size:  # only stale states move their centre
+        centre[moved] = take_rows(known, moved) + scale_rows(0.5 * take_rows(travel, moved), take_rows(velocity, moved))
     return centre, np.where(better, capsule, drift)
 
 
 def _speed_bound(known: np.ndarray | None, age: np.ndarray, settings_v: float, max_accel: float,
-                 tick_s: float) -> np.ndarray:
+                 tick_s: float, speed: np.ndarray | None = None) -> np.ndarray:
     """Largest speed [m/s] a robot can have now whose state ``age`` ticks old said ``known``
-    (None: unknown, V)."""
+    (None: unknown, V); ``speed``: |known| (E,) when the caller has it already."""
     if known is None or not math.isfinite(max_accel):
         return np.full(age.shape[0], settings_v)
-    return np.minimum(settings_v, _norm(known) + max_accel * age * tick_s)
+    return np.minimum(settings_v, (_norm(known) if speed is None else speed) + max_accel * age * tick_s)
 
 
 class LinkSets(NamedTuple):
@@ -214,15 +219,17 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     set toward the neighbour when the owner's reach disk lies outside that; the one-sided
     disk for links not yet confirmed by the handshake (module docstring)."""
     owner = views.link_owner
-    own = views.position[owner]
+    own = take_rows(views.position, owner)
     age = views.ages().astype(float)
     # where j may be now: within drift of other (V a h, or tighter with the acceleration limit)
-    other, drift = stale_estimate(views.link_position, views.link_velocity, age, max_speed, max_accel, tick_s)
-    distance = _norm(other - own)
-    own_speed = _norm(views.own_velocity()[owner])
+    other_speed = None if views.link_velocity is None else norm_rows(views.link_velocity)
+    other, drift = stale_estimate(views.link_position, views.link_velocity, age, max_speed, max_accel, tick_s,
+                                  speed=other_speed)
+    distance, toward = unit(other - own)
+    own_speed = take_rows(_norm(views.own_velocity()), owner)
     reach_own = braking_travel(own_speed, max_accel, tick_s)
-    reach_other = braking_travel(_speed_bound(views.link_velocity, age, max_speed, max_accel, tick_s),
-                                 max_accel, tick_s)
+    reach_other = braking_travel(_speed_bound(views.link_velocity, age, max_speed, max_accel, tick_s,
+                                              speed=other_speed), max_accel, tick_s)
     center = 0.5 * (own + other)
     radius = np.maximum(0.5 * (distance - drift) + reach_own,
                         0.5 * (comm_range - 2.0 * margin + reach_own - reach_other)) - 0.5 * drift
@@ -231,28 +238,36 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     # Outside the shrunk set: the ray set toward q^_j (module docstring) instead of braking.
     ray_length = distance - _SQRT2 * drift
     ray = outside & (ray_length > 0)
-    _, toward = unit(other - own)
-    center = np.where(ray[:, None], own + 0.5 * ray_length[:, None] * toward, center)
-    radius = np.where(ray, 0.5 * ray_length, radius)
-    reach = np.where(ray, 0.0, reach)
+    rays = np.flatnonzero(ray)
+    if rays.size:
+        half_length = 0.5 * take_rows(ray_length, rays)
+        center[rays] = take_rows(own, rays) + scale_rows(half_length, take_rows(toward, rays))
+        radius[rays] = half_length
+        reach[rays] = 0.0
     hold = outside & ~ray
     confirmed = views.confirmed()
-    if not np.all(confirmed):
+    if not confirmed.all():
         # whatever j does this tick (it may not enforce the link yet): it ends within drift +
         # V h of other, with a reach of at most beta(V); so Psi' <= r - margin
         worst_reach = float(braking_travel(np.array([max_speed]), max_accel, tick_s)[0])
         lone_radius = comm_range - margin - drift - max_speed * tick_s - worst_reach
         lone = ~confirmed & (lone_radius > 0) & (distance + reach_own <= lone_radius)
-        center = np.where(lone[:, None], other, center)
-        radius = np.where(lone, lone_radius, radius)
-        reach = np.where(lone, 1.0, reach)
-        hold = np.where(lone, False, hold)
-        ray = ray & ~lone  # a one-sided disk replaces the ray set
+        lones = np.flatnonzero(lone)
+        if lones.size:
+            center[lones] = take_rows(other, lones)
+            radius[lones] = take_rows(lone_radius, lones)
+            reach[lones] = 1.0
+            hold[lones] = False
+            ray = ray & ~lone  # a one-sided disk replaces the ray set
+            rays = np.flatnonzero(ray)
     ray_speed = np.maximum(own_speed, 0.5 * max_accel * tick_s) if math.isfinite(max_accel) \
         else np.full(owner.shape[0], np.inf)
-    cone_owner = np.concatenate([owner[ray], owner[ray]])
-    cone_normal = np.concatenate([rotate(toward[ray], 0.75 * np.pi), rotate(toward[ray], -0.75 * np.pi)])
-    cone_offset = np.einsum("ij,ij->i", cone_normal, np.concatenate([own[ray], own[ray]]))
+    ray_owner = take_rows(owner, rays)
+    ray_toward = take_rows(toward, rays)
+    ray_own = take_rows(own, rays)
+    cone_owner = np.concatenate([ray_owner, ray_owner])
+    cone_normal = np.concatenate([rotate(ray_toward, 0.75 * np.pi), rotate(ray_toward, -0.75 * np.pi)])
+    cone_offset = dot_rows(cone_normal, np.concatenate([ray_own, ray_own]))
     return LinkSets(owner, center, radius, reach, hold, ray, ray_speed, cone_owner, cone_normal, cone_offset)
 
 
@@ -261,13 +276,13 @@ def obstacle_planes(views: LocalViews, robot_radius: float, margin: float, max_a
     """Tangent half-planes of the obstacles inflated by ``robot_radius + margin``, bounding
     the reach disk. Returns ``(owner, normal (M, 2), offset (M,))``: normal . x + beta' <= offset."""
     owner = views.obstacle_owner
-    away = views.position[owner] - views.obstacle_center
+    away = take_rows(views.position, owner) - views.obstacle_center
     distance, outward = unit(away)
-    reach_own = braking_travel(_norm(views.own_velocity()[owner]), max_accel, tick_s)
+    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
     clearance = np.minimum(views.obstacle_radius + robot_radius + margin, distance - reach_own)
     # outward . (x - c) - beta' >= clearance  <=>  (-outward) . x + beta' <= -(outward . c + clearance)
     normal = -outward
-    offset = -(np.einsum("ij,ij->i", outward, views.obstacle_center) + clearance)
+    offset = -(dot_rows(outward, views.obstacle_center) + clearance)
     return owner, normal, offset
 
 
@@ -284,19 +299,21 @@ def body_planes(
     if owner.size == 0 or robot_radius <= 0:
         empty = np.zeros(0)
         return _EMPTY_INDEX, np.zeros((0, 2)), empty, np.zeros(0, dtype=bool)
-    own = views.position[owner]
+    own = take_rows(views.position, owner)
     age = np.zeros(owner.shape[0]) if views.body_age_ticks is None else views.body_age_ticks.astype(float)
-    other, drift = stale_estimate(views.body_position, views.body_velocity, age, max_speed, max_accel, tick_s)
+    other_speed = None if views.body_velocity is None else norm_rows(views.body_velocity)
+    other, drift = stale_estimate(views.body_position, views.body_velocity, age, max_speed, max_accel, tick_s,
+                                  speed=other_speed)
     distance, toward = unit(other - own)
-    reach_own = braking_travel(_norm(views.own_velocity()[owner]), max_accel, tick_s)
-    reach_other = braking_travel(_speed_bound(views.body_velocity, age, max_speed, max_accel, tick_s),
-                                 max_accel, tick_s)
+    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
+    reach_other = braking_travel(_speed_bound(views.body_velocity, age, max_speed, max_accel, tick_s,
+                                              speed=other_speed), max_accel, tick_s)
     sine = np.minimum(1.0, drift / np.where(distance > 0, distance, 1.0))
     chord = np.sqrt(np.maximum(2.0 - 2.0 * np.sqrt(1.0 - sine * sine), 0.0))  # 2 sin(theta/2)
     bound = np.maximum(reach_own, 0.5 * (distance - drift) - (robot_radius + margin)
                        - 0.5 * (reach_other - reach_own)) - max_speed * tick_s * chord
     hold = (distance == 0) | (drift >= distance)
-    offset = np.einsum("ij,ij->i", toward, own) + bound
+    offset = dot_rows(toward, own) + bound
     return owner, toward, offset, hold
 
 

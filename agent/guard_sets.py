@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.control import braking_travel
+from agent.views import dot_rows, norm_rows, scale_rows, take_rows
 
 # Numerical slack [m]: targets are placed this far inside each constraint so round-off can
 # never put a robot on or beyond a boundary (and d < r stays strict with margin = 0).
@@ -27,7 +28,7 @@ _EMPTY_INDEX = np.zeros(0, dtype=np.intp)
 
 
 def _norm(vectors: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("ij,ij->i", vectors, vectors))
+    return norm_rows(vectors)
 
 
 @dataclass(frozen=True)
@@ -71,8 +72,12 @@ def unit(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Row norms and unit rows; a zero row gets the unit vector (1, 0)."""
     norm = _norm(vectors)
     safe = np.where(norm > 0, norm, 1.0)
-    unit = vectors / safe[:, None]
-    unit[norm == 0] = (1.0, 0.0)
+    unit = np.empty((norm.shape[0], 2))
+    np.divide(vectors[:, 0], safe, out=unit[:, 0])
+    np.divide(vectors[:, 1], safe, out=unit[:, 1])
+    zero = np.flatnonzero(norm == 0)
+    if zero.size:
+        unit[zero] = (1.0, 0.0)
     return norm, unit
 
 
@@ -109,16 +114,18 @@ def subset(sets: Constraints, robots: np.ndarray) -> Constraints:
 def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each row, the interval [lo, hi] of s in [0, 1] with |p0 + s p1| + b s <= a (a
     convex function of s, so an interval); lo > hi when there is none."""
-    f0 = _norm(p0) - a
+    p1_sq = dot_rows(p1, p1)
+    p0_sq = dot_rows(p0, p0)
+    f0 = np.sqrt(p0_sq) - a
     f1 = _norm(p0 + p1) + b - a
-    qa = np.einsum("ij,ij->i", p1, p1) - b * b
-    qb = np.einsum("ij,ij->i", p0, p1) + a * b
-    qc = np.einsum("ij,ij->i", p0, p0) - a * a
+    qa = p1_sq - b * b
+    qb = dot_rows(p0, p1) + a * b
+    qc = p0_sq - a * a
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         disc = qb * qb - qa * qc
         root = np.sqrt(np.maximum(disc, 0.0))
         t = -(qb + np.where(qb >= 0, root, -root))
-        linear = np.abs(qa) <= 1e-12 * np.maximum(np.einsum("ij,ij->i", p1, p1) + b * b, 1e-300)
+        linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
         first = np.where(linear, -qc / (2.0 * qb), t / qa)
         second = np.where(linear, first, qc / t)
         roots = np.stack([first, second], axis=1)
@@ -176,13 +183,15 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         reach_all = sets.disk_reach_or_zero()
         radius_all = sets.disk_radius - EPS
         o_all = sets.disk_owner
-        end_value = _norm(x_end[o_all] - sets.disk_center) + reach_all * beta_end[o_all] - radius_all
-        start_value = _norm(x_start[o_all] - sets.disk_center) + reach_all * beta_start[o_all] - radius_all
-        active = (end_value > 0) | (start_value > 0)
-        if np.any(active):
-            o, reach, radius = o_all[active], reach_all[active], radius_all[active]
-            p0 = x_start[o] - sets.disk_center[active]
-            p1 = x_end[o] - x_start[o]
+        end_value = _norm(take_rows(x_end, o_all) - sets.disk_center) + reach_all * take_rows(beta_end, o_all) \
+            - radius_all
+        start_value = _norm(take_rows(x_start, o_all) - sets.disk_center) \
+            + reach_all * take_rows(beta_start, o_all) - radius_all
+        active = np.flatnonzero((end_value > 0) | (start_value > 0))
+        if active.size:
+            o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
+            p0 = take_rows(x_start, o) - take_rows(sets.disk_center, active)
+            p1 = take_rows(x_end, o) - take_rows(x_start, o)
             low, high = _disk_interval(p0, p1, radius - reach * offset[o], reach * slope[o])
             low = np.where(split[o], np.maximum(low, knee[o]), low)
             cut = split[o] & (reach > 0)
@@ -196,11 +205,13 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         reach_all = sets.plane_reach_or_zero()
         o_all = sets.plane_owner
         limit_all = sets.plane_offset - EPS
-        n0_all = np.einsum("ij,ij->i", sets.plane_normal, x_start[o_all]) - limit_all
-        n1_all = np.einsum("ij,ij->i", sets.plane_normal, x_end[o_all]) - limit_all
-        active = (n0_all + reach_all * beta_start[o_all] > 0) | (n1_all + reach_all * beta_end[o_all] > 0)
-        if np.any(active):
-            o, reach, n0, n1 = o_all[active], reach_all[active], n0_all[active], n1_all[active]
+        n0_all = dot_rows(sets.plane_normal, take_rows(x_start, o_all)) - limit_all
+        n1_all = dot_rows(sets.plane_normal, take_rows(x_end, o_all)) - limit_all
+        active = np.flatnonzero((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
+                                | (n1_all + reach_all * take_rows(beta_end, o_all) > 0))
+        if active.size:
+            o, reach = take_rows(o_all, active), take_rows(reach_all, active)
+            n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
             low, high = _plane_interval(n0 + reach * offset[o], n1 + reach * (offset[o] + slope[o]))
             low = np.where(split[o], np.maximum(low, knee[o]), low)
             cut = split[o] & (reach > 0)
@@ -233,13 +244,13 @@ def inside(position: np.ndarray, velocity: np.ndarray, sets: Constraints, tick_s
     beta = braking_travel(_norm(velocity), max_accel, tick_s)
     if sets.disk_owner.size:
         o = sets.disk_owner
-        value = _norm(points[o] - sets.disk_center) + sets.disk_reach_or_zero() * beta[o]
+        value = _norm(take_rows(points, o) - sets.disk_center) + sets.disk_reach_or_zero() * take_rows(beta, o)
         bad = (value > sets.disk_radius - tolerance) | (sets.disk_radius - tolerance < 0)
-        ok[o[bad]] = False
+        ok[take_rows(o, np.flatnonzero(bad))] = False
     if sets.plane_owner.size:
         o = sets.plane_owner
-        value = np.einsum("ij,ij->i", sets.plane_normal, points[o]) + sets.plane_reach_or_zero() * beta[o]
-        ok[o[value > sets.plane_offset - tolerance]] = False
+        value = dot_rows(sets.plane_normal, take_rows(points, o)) + sets.plane_reach_or_zero() * take_rows(beta, o)
+        ok[take_rows(o, np.flatnonzero(value > sets.plane_offset - tolerance))] = False
     return ok
 
 

@@ -89,14 +89,59 @@ class LocalViews:
         return self.link_confirmed
 
 
+# Row-wise helpers for (E,) and (E, 2) edge arrays. Each gives exactly the values of the plain
+# numpy expression in its docstring (the same floating-point operations in the same order);
+# they exist because numpy's fancy indexing, broadcasting against a column and row-wise
+# ``where`` on (E, 2) arrays cost 3-10 times as much as these forms at the simulator's sizes.
+
+
+def take_rows(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``values[index]`` for an integer ``index`` array: rows of an (N,) or (N, d) array."""
+    return values.take(index, axis=0)
+
+
+def where_rows(mask: np.ndarray, chosen: np.ndarray | float, other: np.ndarray | float) -> np.ndarray:
+    """``np.where(mask[:, None], chosen, other)``: (E, 2) rows of ``chosen`` where ``mask``
+    (E,), else of ``other``; each an (E, 2) array or a scalar."""
+    if (isinstance(chosen, np.ndarray) and isinstance(other, np.ndarray) and chosen.dtype == np.float64
+            and other.dtype == np.float64 and chosen.ndim == 2 and other.ndim == 2 and chosen.shape[1] == 2
+            and other.shape[1] == 2 and chosen.flags.c_contiguous and other.flags.c_contiguous):
+        # one 16-byte item per row: a plain 1-D select
+        picked = np.where(mask, chosen.view(np.complex128)[:, 0], other.view(np.complex128)[:, 0])
+        return picked.view(np.float64).reshape(-1, 2)
+    return np.where(np.asarray(mask)[:, None], chosen, other)
+
+
+def scale_rows(factor: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``factor[:, None] * vectors``: each row of ``vectors`` (E, 2) times ``factor`` (E,)."""
+    result = np.empty((factor.shape[0], 2))
+    np.multiply(factor, vectors[:, 0], out=result[:, 0])
+    np.multiply(factor, vectors[:, 1], out=result[:, 1])
+    return result
+
+
+def dot_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """``np.einsum("ij,ij->i", first, second)`` for (E, 2) arrays: row-wise dot products
+    (einsum sums into a zero, so a product sum of -0 is +0: the trailing + 0.0)."""
+    result = first[:, 0] * second[:, 0]
+    result += first[:, 1] * second[:, 1]
+    result += 0.0
+    return result
+
+
+def norm_rows(vectors: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(vectors, axis=1)`` for an (E, 2) array: row lengths."""
+    return np.sqrt(vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1])
+
+
 def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int) -> np.ndarray:
     """Sum per-edge ``values`` (E,) or (E, d) into per-robot totals (N,) or (N, d)."""
     if values.ndim == 1:
         return np.bincount(owner, weights=values, minlength=robot_count)
-    return np.stack(
-        [np.bincount(owner, weights=values[:, c], minlength=robot_count) for c in range(values.shape[1])],
-        axis=1,
-    )
+    result = np.empty((robot_count, values.shape[1]))
+    for c in range(values.shape[1]):
+        result[:, c] = np.bincount(owner, weights=values[:, c], minlength=robot_count)
+    return result
 
 
 def segment_min(owner: np.ndarray, values: np.ndarray, robot_count: int, initial: float) -> np.ndarray:

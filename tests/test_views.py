@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from agent.views import obstacles_in_range, single_robot_views, views_from_states
 
@@ -89,3 +90,29 @@ def test_views_from_states_equal_hand_built_views(with_bodies):
     for name in vars(expected):
         got, want = getattr(views, name), getattr(expected, name)
         assert got.dtype.kind == want.dtype.kind and got.shape == want.shape and np.array_equal(got, want), name
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 300), st.integers(-6, 6))
+def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
+    """agent.views's row helpers are faster spellings of numpy expressions: bit for bit the
+    same values (zeros, signs and all)."""
+    from agent.views import dot_rows, norm_rows, scale_rows, take_rows, where_rows
+
+    rng = np.random.default_rng(seed)
+    first = rng.normal(size=(rows, 2)) * 10.0 ** exponent
+    second = rng.normal(size=(rows, 2))
+    first[rng.random(rows) < 0.1] = 0.0
+    factor = rng.normal(size=rows)
+    mask = rng.random(rows) < 0.5
+    index = rng.integers(0, max(rows, 1), size=2 * rows) if rows else np.zeros(0, dtype=np.intp)
+    same = lambda a, b: a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()  # noqa: E731
+    assert same(dot_rows(first, second), np.einsum("ij,ij->i", first, second))
+    assert same(norm_rows(first), np.linalg.norm(first, axis=1))
+    assert same(scale_rows(factor, first), factor[:, None] * first)
+    assert same(where_rows(mask, first, second), np.where(mask[:, None], first, second))
+    assert same(where_rows(mask, first, 0.0), np.where(mask[:, None], first, 0.0))
+    assert same(where_rows(mask, first[:, ::-1], second), np.where(mask[:, None], first[:, ::-1], second))
+    if rows:
+        assert same(take_rows(first, index), first[index])
+        assert same(take_rows(factor, index), factor[index])
