@@ -18,8 +18,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from agent.views import norm_rows, take_rows
 
 # Below this many robots, pairs come from a dense distance matrix; above it, from a KD-tree.
 # Agents see few robots and so never load scipy (about 35 MB of resident memory).
@@ -61,6 +64,11 @@ def initial_pairs(positions: np.ndarray, comm_range: float) -> np.ndarray:
     return pairs[order]
 
 
+def _pair_distance(positions: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(P,) |q_i - q_j| [m] of each pair (i, j) of ``pairs`` (P, 2)."""
+    return norm_rows(take_rows(positions, pairs[:, 0]) - take_rows(positions, pairs[:, 1]))
+
+
 def update_pairs(
     pairs: np.ndarray, positions: np.ndarray, comm_range: float, hysteresis: float,
     reach: np.ndarray | None = None,
@@ -72,12 +80,11 @@ def update_pairs(
     that stretched to d >= r (lost, and counted by the metrics).
     """
     robot_count = positions.shape[0]
-    distance = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
-    kept_mask = distance < comm_range
+    kept_mask = _pair_distance(positions, pairs) < comm_range
     kept, broken = pairs[kept_mask], pairs[~kept_mask]
     candidates = pairs_within(positions, comm_range - hysteresis)
     if reach is not None and candidates.size and np.any(reach > 0):
-        gap = np.linalg.norm(positions[candidates[:, 0]] - positions[candidates[:, 1]], axis=1)
+        gap = _pair_distance(positions, candidates)
         candidates = candidates[gap + reach[candidates[:, 0]] + reach[candidates[:, 1]] < comm_range - hysteresis]
     # The kept links are sorted; only candidates not among them are new (usually few).
     kept_keys = _pair_keys(kept, robot_count)
@@ -90,6 +97,99 @@ def update_pairs(
     keys = np.sort(np.concatenate([kept_keys, candidate_keys]))
     links = np.stack([keys // robot_count, keys % robot_count], axis=1).astype(np.intp)
     return links, broken
+
+
+@dataclass(frozen=True)
+class PairTable:
+    """The simulator's candidate pairs (a Verlet list): every pair i < j closer than
+    ``radius`` [m] at the ``anchor`` (N, 2) positions [m], key-sorted: ``pairs`` (T, 2),
+    ``keys`` (T,) = i N + j. While no robot has moved ``skin`` / 2 [m] from its anchor it
+    holds every pair closer than radius - skin (the two ends moved less than skin together).
+    ``links`` (E, 2): the link array it was last updated with, ``link_rows`` (E,) their rows."""
+
+    pairs: np.ndarray
+    keys: np.ndarray
+    anchor: np.ndarray
+    radius: float
+    skin: float
+    links: np.ndarray | None = None
+    link_rows: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class LinkUpdate:
+    """One tick of eq. (3) (``update_links``): the sorted (E', 2) ``links`` after it (the
+    very array passed in when nothing changed), the (b, 2) ``broken`` links (d >= r), the
+    (a, 2) ``added`` links (sorted), and the pair table for the next tick."""
+
+    links: np.ndarray
+    broken: np.ndarray
+    added: np.ndarray
+    table: PairTable
+
+
+#: The simulator's pair table reaches this fraction of r beyond r: it is rebuilt (one KD-tree)
+#: once a robot has moved TABLE_REBUILD of that since the last build (every 5 ticks or more at
+#: 1 m/s, 0.1 s ticks, r = 4 m).
+TABLE_SKIN_FRACTION = 0.25
+#: ... a little under half the skin, so round-off in the distances never matters.
+TABLE_REBUILD = 0.45
+
+
+def pair_table(positions: np.ndarray, comm_range: float) -> PairTable:
+    """A fresh ``PairTable`` at ``positions`` (N, 2) [m] for links of range ``comm_range`` [m]."""
+    skin = TABLE_SKIN_FRACTION * comm_range
+    pairs = pairs_within(positions, comm_range + skin)
+    keys = _pair_keys(pairs, positions.shape[0])
+    order = np.argsort(keys)
+    return PairTable(pairs=take_rows(pairs, order), keys=take_rows(keys, order), anchor=positions.copy(),
+                     radius=comm_range + skin, skin=skin)
+
+
+def _table_serves(table: PairTable | None, positions: np.ndarray, comm_range: float) -> bool:
+    if table is None or table.anchor.shape != positions.shape \
+            or table.radius != comm_range + TABLE_SKIN_FRACTION * comm_range:
+        return False
+    return bool(positions.shape[0] == 0 or np.max(norm_rows(positions - table.anchor)) < TABLE_REBUILD * table.skin)
+
+
+def update_links(
+    pairs: np.ndarray, positions: np.ndarray, comm_range: float, hysteresis: float,
+    reach: np.ndarray | None = None, table: PairTable | None = None,
+) -> LinkUpdate:
+    """``update_pairs`` for key-sorted ``pairs`` (E, 2), with what changed, its new pairs
+    taken from a ``PairTable`` (rebuilt when ``table`` is None or no longer covers every
+    pair in range) instead of a KD-tree query every tick. The same rule: a link is kept while
+    d < r; a pair not linked becomes one when d (+ beta_i + beta_j with ``reach``) < r - omega
+    (strict in the distances computed here; ``pairs_within`` decides d < r - omega up to the
+    KD-tree's own round-off)."""
+    robot_count = positions.shape[0]
+    kept_mask = _pair_distance(positions, pairs) < comm_range
+    if not _table_serves(table, positions, comm_range):
+        table = pair_table(positions, comm_range)
+    if table.links is pairs:
+        rows = table.link_rows
+    else:
+        link_keys = _pair_keys(pairs, robot_count)
+        slot = np.minimum(np.searchsorted(table.keys, link_keys), max(table.keys.size - 1, 0))
+        found = table.keys[slot] == link_keys if table.keys.size else np.zeros(link_keys.shape[0], dtype=bool)
+        if np.any(kept_mask & ~found):  # a link in range the table lacks: not built for these links
+            table = pair_table(positions, comm_range)
+            slot = np.minimum(np.searchsorted(table.keys, link_keys), max(table.keys.size - 1, 0))
+        rows = slot  # rows of the kept links are exact; the others are dropped below
+    kept_rows = rows[kept_mask]
+    linked = np.zeros(table.keys.shape[0], dtype=bool)
+    linked[kept_rows] = True
+    gap = _pair_distance(positions, table.pairs)
+    if reach is not None and np.any(reach > 0):
+        gap = gap + take_rows(reach, table.pairs[:, 0]) + take_rows(reach, table.pairs[:, 1])
+    new_rows = np.flatnonzero((gap < comm_range - hysteresis) & ~linked)
+    broken = pairs[~kept_mask]
+    if new_rows.size == 0 and broken.shape[0] == 0:
+        return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
+    link_rows = np.sort(np.concatenate([kept_rows, new_rows])) if new_rows.size else kept_rows
+    links = take_rows(table.pairs, link_rows)
+    return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replace(table, links=links, link_rows=link_rows))
 
 
 def next_link_set(

@@ -27,8 +27,8 @@ from scipy.spatial import cKDTree
 from agent.brain import ControllerSettings, decide
 from agent.control import braking_travel
 from agent.hal import kinematics
-from agent.links import initial_pairs, update_pairs
-from agent.views import LocalViews
+from agent.links import PairTable, initial_pairs, update_links
+from agent.views import LocalViews, norm_rows, take_rows, where_rows
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,9 @@ class WorldState:
             progress of a robot's tick-k state: what its state says in ``vel``).
         edge_known_velocity: (2E, 2) the neighbour's ``velocity`` as last received [m/s].
         body_known_velocity: (2B, 2) likewise for body pairs [m/s].
+        pair_table: the candidate pairs of the link update (``agent.links.PairTable``), kept
+            from tick to tick so the pairs in range are not searched anew every tick; None:
+            built at the next step. Not part of what the swarm is (not compared).
     """
 
     tick: int
@@ -134,6 +137,7 @@ class WorldState:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     edge_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     body_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    pair_table: PairTable | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -209,10 +213,59 @@ def initial_state(
     return state
 
 
-def _rekey_edges(state: WorldState, links: np.ndarray) -> WorldState:
+def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, added: np.ndarray) -> WorldState | None:
+    """``_rekey_edges`` when ``links`` are the state's links less ``removed`` (b, 2) plus
+    ``added`` (a, 2) (sorted): the kept directed edges keep their rows in order, the new
+    ones are inserted at their keys, without sorting or looking up every edge again. None
+    when the state's edge arrays do not match that (then ``_rekey_edges`` rebuilds them)."""
+    robot_count = state.position.shape[0]
+    edge_count = state.edge_owner.shape[0]
+    if edge_count != 2 * state.links.shape[0] or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] \
+            + 2 * added.shape[0]:
+        return None
+    old_keys = state.edge_owner.astype(np.int64) * robot_count + state.edge_other
+    removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
+                                   removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
+    slot = np.searchsorted(old_keys, removed_keys)
+    if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
+        return None
+    kept = np.delete(np.arange(edge_count), slot)
+    kept_keys = take_rows(old_keys, kept)
+    added_keys = np.sort(np.concatenate([added[:, 0].astype(np.int64) * robot_count + added[:, 1],
+                                         added[:, 1].astype(np.int64) * robot_count + added[:, 0]]))
+    at = np.searchsorted(kept_keys, added_keys)
+    if kept.size and np.any(take_rows(kept_keys, np.minimum(at, kept.size - 1)) == added_keys):
+        return None  # an added link that is there already
+    # rows of the new arrays: kept rows of the old ones, then the added ones (after the old rows)
+    source = np.insert(kept, at, edge_count + np.arange(added_keys.shape[0]))
+    added_owner = (added_keys // robot_count).astype(np.intp)
+    added_other = (added_keys % robot_count).astype(np.intp)
+
+    def merged(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+        return take_rows(np.concatenate([old, new.astype(old.dtype, copy=False)]), source)
+
+    return replace(
+        state,
+        links=links,
+        edge_owner=merged(state.edge_owner, added_owner),
+        edge_other=merged(state.edge_other, added_other),
+        edge_known_position=merged(state.edge_known_position, take_rows(state.position, added_other)),
+        edge_known_velocity=merged(state.edge_known_velocity, take_rows(state.velocity, added_other)),
+        edge_age_ticks=merged(state.edge_age_ticks, np.zeros(added_keys.shape[0], dtype=np.int64)),
+        edge_confirmed=merged(state.edge_confirmed, np.zeros(added_keys.shape[0], dtype=bool)),
+    )
+
+
+def _rekey_edges(state: WorldState, links: np.ndarray, removed: np.ndarray | None = None,
+                 added: np.ndarray | None = None) -> WorldState:
     """Directed-edge arrays for a new link set, carrying knowledge over for kept links; a new
     link starts with the neighbour's current state (it was created on hearing it), not yet
-    confirmed by the handshake."""
+    confirmed by the handshake. With ``removed`` and ``added`` (what changed from the state's
+    links), only those edges are touched."""
+    if removed is not None and added is not None:
+        merged = _merged_edges(state, links, removed, added)
+        if merged is not None:
+            return merged
     robot_count = state.position.shape[0]
     owner, other, keys = _directed_edges(links, robot_count)
     old_keys = state.edge_owner.astype(np.int64) * robot_count + state.edge_other
@@ -266,15 +319,15 @@ def deliver_states(state: WorldState, packet_loss: float, rng: np.random.Generat
     else:
         received = rng.random(owner.shape[0]) >= packet_loss
     if not tracked:
-        known = np.where(received[:, None], state.position[state.edge_other], state.edge_known_position)
-        known_velocity = np.where(received[:, None], state.velocity[state.edge_other], state.edge_known_velocity)
+        known = where_rows(received, take_rows(state.position, state.edge_other), state.edge_known_position)
+        known_velocity = where_rows(received, take_rows(state.velocity, state.edge_other), state.edge_known_velocity)
         age = np.where(received, 0, state.edge_age_ticks + 1)
         return replace(
             state, edge_known_position=known, edge_known_velocity=known_velocity, edge_age_ticks=age,
             edge_confirmed=state.edge_confirmed | received,
         )
-    body_known = np.where(received[:, None], state.position[state.body_other], state.body_known_position)
-    body_known_velocity = np.where(received[:, None], state.velocity[state.body_other], state.body_known_velocity)
+    body_known = where_rows(received, take_rows(state.position, state.body_other), state.body_known_position)
+    body_known_velocity = where_rows(received, take_rows(state.velocity, state.body_other), state.body_known_velocity)
     body_age = np.where(received, 0, state.body_age_ticks + 1)
     robot_count = state.position.shape[0]
     body_keys = state.body_owner.astype(np.int64) * robot_count + state.body_other
@@ -419,10 +472,11 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     settings = config.settings
     reach = braking_travel(np.linalg.norm(velocity, axis=1), settings.max_accel, settings.tick_s) \
         if settings.guard else None
-    links, broken = update_pairs(state.links, position, settings.comm_range, settings.hysteresis, reach)
-    moved = replace(moved, tick=state.tick + 1, time_s=(state.tick + 1) * dt)
-    if links.shape != state.links.shape or not np.array_equal(links, state.links):
-        moved = _rekey_edges(moved, links)
+    update = update_links(state.links, position, settings.comm_range, settings.hysteresis, reach, state.pair_table)
+    links, broken = update.links, update.broken
+    moved = replace(moved, tick=state.tick + 1, time_s=(state.tick + 1) * dt, pair_table=update.table)
+    if links is not state.links:
+        moved = _rekey_edges(moved, links, removed=broken, added=update.added)
     if config.settings.robot_radius > 0:
         moved = _rekey_bodies(moved, config.settings.comm_range)
     return moved, StepInfo(velocity=velocity, links_before=state.links, broken=broken, wheel_speeds=wheel_commands)

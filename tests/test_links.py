@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from agent.links import initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, update_pairs
+from agent.links import initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, update_links, update_pairs
 
 RANGE, HYSTERESIS = 4.0, 0.1
 
@@ -142,3 +142,29 @@ def test_links_and_robots_never_heard_are_always_followed_and_followed_ones_stay
     assert "edge" in robots_to_follow(own, far, unknown=[], links=frozenset(), followed=frozenset({"edge"}), **common)
     far["edge"] = (np.array([7.7, 0.0]), 0.0)
     assert "edge" not in robots_to_follow(own, far, unknown=[], links=frozenset(), followed=frozenset({"edge"}), **common)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([2, 5, 20, 60, 300]), st.floats(0.0, 0.6), st.booleans())
+def test_link_update_from_the_pair_table_matches_update_pairs(seed, robot_count, step_m, with_reach):
+    """update_links (the simulator's, candidates from a kept PairTable) gives update_pairs's
+    links and broken links every tick, says which links it added, and passes the very link
+    array back when nothing changed; the table is rebuilt when robots move too far."""
+    rng = np.random.default_rng(seed)
+    side = 4.0 * np.sqrt(np.pi * robot_count / 6.0)
+    positions = rng.uniform(0, side, size=(robot_count, 2))
+    links = initial_pairs(positions, RANGE)
+    table = None
+    for _ in range(8):
+        positions = positions + rng.normal(0, step_m, size=positions.shape)
+        reach = rng.uniform(0, 0.2, robot_count) if with_reach else None
+        expected_links, expected_broken = update_pairs(links, positions, RANGE, HYSTERESIS, reach)
+        update = update_links(links, positions, RANGE, HYSTERESIS, reach, table)
+        assert update.links.tolist() == expected_links.tolist()
+        assert update.broken.tolist() == expected_broken.tolist()
+        before = {tuple(pair) for pair in links.tolist()}
+        added = sorted(pair for pair in map(tuple, expected_links.tolist()) if pair not in before)
+        assert [tuple(pair) for pair in update.added.tolist()] == added
+        if not update.added.size and not update.broken.size:
+            assert update.links is links
+        links, table = update.links, update.table

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from agent.brain import ControllerSettings
 from agent.scenario import load_scenario
@@ -172,3 +173,32 @@ def test_guarded_bodies_with_loss_never_collide(law):
         d = np.linalg.norm(world.state.position[:, None] - world.state.position[None], axis=2)
         np.fill_diagonal(d, np.inf)
         assert d.min() > 0.5
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(2, 60))
+def test_edges_merged_for_a_link_change_equal_edges_rebuilt_from_the_links(seed, robot_count):
+    """sim.world: the directed-edge arrays after a link change, merged from what changed,
+    are those rebuilt from the new link set (knowledge of kept links carried over, new links
+    fresh and unconfirmed)."""
+    from sim.world import _merged_edges, _rekey_edges
+
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, 4.0 * np.sqrt(robot_count), size=(robot_count, 2))
+    state = initial_state(positions, np.zeros(robot_count), comm_range=4.0)
+    state = deliver_states(state.__class__(**{**state.__dict__, "position": positions + 0.1,
+                                              "velocity": rng.normal(size=(robot_count, 2))}), 0.5, rng)
+    state = state.__class__(**{**state.__dict__, "edge_confirmed": rng.random(state.edge_owner.shape[0]) < 0.5})
+    links = {tuple(pair) for pair in state.links.tolist()}
+    removed = sorted(pair for pair in links if rng.random() < 0.3)
+    candidates = [(i, j) for i in range(robot_count) for j in range(i + 1, robot_count) if (i, j) not in links]
+    added = sorted(pair for pair in candidates if rng.random() < 0.05)
+    new_links = np.array(sorted((links - set(removed)) | set(added)), dtype=np.intp).reshape(-1, 2)
+    as_array = lambda pairs: np.array(pairs, dtype=np.intp).reshape(-1, 2)  # noqa: E731
+    rebuilt = _rekey_edges(state, new_links)
+    merged = _merged_edges(state, new_links, as_array(removed), as_array(added))
+    assert merged is not None
+    for name in ("links", "edge_owner", "edge_other", "edge_known_position", "edge_known_velocity",
+                 "edge_age_ticks", "edge_confirmed"):
+        np.testing.assert_array_equal(getattr(merged, name), getattr(rebuilt, name), err_msg=name)
+        assert getattr(merged, name).dtype == getattr(rebuilt, name).dtype, name
