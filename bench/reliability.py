@@ -64,21 +64,21 @@ def fault_free(workdir: Path) -> dict[str, Any]:
 
 
 def kernel_loss(percent: int, rto_min_ms: int | None = None, dead_after_s: float | None = None,
-                overrides: dict[str, Any] | None = None) -> Callable[[Path], dict[str, Any]]:
+                overrides: dict[str, Any] | None = None, links: str = "tcp+datagrams") -> Callable[[Path], dict[str, Any]]:
     def trial(workdir: Path) -> dict[str, Any]:
         ids = _ids()
         with netns.NetnsLab([*ids, "mon"], tcp_rto_min_ms=rto_min_ms) as lab:
             lab.set_loss(percent, ids, exempt=["mon"])
             with SwarmRun(workdir, SCENARIO, mcap=_mcap(workdir), agent_args=_agent_args(), lab=lab,
                           duration_s=DURATION_S, startup_s=STARTUP_S, dead_after_s=dead_after_s,
-                          config_overrides=overrides) as run:
+                          config_overrides=overrides, links=links) as run:
                 run.start()
                 row = run.summary(run.wait_result(DURATION_S + 60))
                 counts = [lab.counters(n) for n in ids]
                 row["kernel_dropped"] = sum(c.get("dropped", 0) for c in counts)
                 row.update(_bring_up(run))
-        # Which link carried what the agents received (after the drop): TCP, or with a QUIC
-        # link per pair, states and beacons as its datagrams (UDP).
+        # Which link carried what the agents received (after the drop): TCP (Zenoh), or UDP
+        # (datagram states, or a QUIC link's datagrams).
         for proto in ("tcp", "udp"):
             row[f"{proto}_kbytes_in"] = round(sum(c.get(f"{proto}_bytes", 0) for c in counts) / 1000)
         return row
@@ -316,20 +316,17 @@ def can_agent_stopped(sig: int) -> Callable[[Path], dict[str, Any]]:
 
 
 def rows(netns_ok: bool) -> list[tuple[str, str, Callable[[Path], dict[str, Any]] | None]]:
-    # One TCP link per pair, as `tether launch` (TCP + QUIC datagrams did not come up reliably
-    # through loss: tests/test_netns_loss.py). Lossy links are deployed with TCP's minimum
-    # retransmission timeout at 20 ms (the default 200 ms turns each lost segment into 2+
-    # ticks of silence; Findings) and dead_after above the longest silence (10 s: at the 2 s
-    # default, 30 % loss made agents declare live neighbours dead and drop their links).
-    netns_rows = [(f"kernel loss {p} % (netns, TCP{', rto_min 20 ms, dead_after 10 s' if p else ''})", f"{p} %",
-                   kernel_loss(p, rto_min_ms=20 if p else None, dead_after_s=10.0 if p else None)
-                   if netns_ok else None)
-                  for p in (0, 10, 30)]
-    # A lossy deployment: a live robot may be silent for seconds, so the lease and dead_after
-    # must outlast that (Findings); the agents hold meanwhile.
-    netns_rows.append(("kernel loss 50 % (netns, TCP, rto_min 20 ms; lease and dead_after 60 s)", "50 %",
-                       kernel_loss(50, rto_min_ms=20, dead_after_s=60.0, overrides={"transport": {"lease_s": 60.0}})
-                       if netns_ok else None))
+    # As `tether launch`: Zenoh on one TCP link per pair, states and beacons as UDP datagrams
+    # (agent.transport.datagrams), every setting at its default.
+    netns_rows = [(f"kernel loss {p} % (netns, datagram states)", f"{p} %", kernel_loss(p) if netns_ok else None)
+                  for p in (0, 10, 30, 50)]
+    # For comparison, states on Zenoh's TCP link as before the datagrams, with the settings
+    # lossy TCP links needed: TCP's minimum retransmission timeout at 20 ms (the default
+    # 200 ms turns each lost segment into 2+ ticks of silence; Findings) and dead_after above
+    # the longest silence (10 s: at the 2 s default, 30 % loss made agents declare live
+    # neighbours dead and drop their links).
+    netns_rows.append(("kernel loss 30 % (netns, states on TCP, rto_min 20 ms, dead_after 10 s)", "30 %",
+                       kernel_loss(30, rto_min_ms=20, dead_after_s=10.0, links="tcp") if netns_ok else None))
     return [("fault-free (loopback)", "0", fault_free), *netns_rows,
             ("partition 4|5 for 10 s, heal (netns)", "0", partition if netns_ok else None),
             ("SIGKILL one agent, restart (loopback)", "0", sigkill_restart),
@@ -535,7 +532,7 @@ def _kernel_note(row: dict[str, Any], good: list[dict[str, Any]], table: list[di
         parts.append(f"a process started {max(late):g} s after tick 0 (machine too busy)")
     tcp = sum(t.get("tcp_kbytes_in", 0) for t in good) / len(good)
     udp = sum(t.get("udp_kbytes_in", 0) for t in good) / len(good)
-    parts.append(f"received per trial {tcp:.0f} kB over TCP" + (f", {udp:.0f} kB over UDP (QUIC)" if udp else ""))
+    parts.append(f"received per trial {tcp:.0f} kB over TCP" + (f", {udp:.0f} kB over UDP" if udp else ""))
     return " (" + "; ".join(parts) + ")"
 
 
@@ -550,7 +547,8 @@ def render(table: list[dict[str, Any]], fuzz: list[dict[str, Any]]) -> str:
         "ground truth plus the agents' own logs. Kernel loss: every agent's namespace drops that",
         "share of the packets it receives from other agents (nftables `numgen random`), so each",
         "direction of a link loses it; Zenoh runs over TCP (UDP sessions lose their declarations,",
-        "see tests/test_netns_loss.py). CAN rows: paper3-p3dx-can (paper law, 3 robots: p1 on",
+        "see tests/test_netns_loss.py) and the agents send their states as UDP datagrams, as `tether",
+        "launch` does (agent.transport.datagrams), unless the row says states on TCP. CAN rows: paper3-p3dx-can (paper law, 3 robots: p1 on",
         "`can-odrive` against simulated ODrives, `tether drives`, on a python-can udp_multicast bus;",
         "p2, p3 on `sim-p3dx`), the drive fault injected at robot time "
         f"{CAN_FAULT_AT_S} s; compare their times with the CAN fault-free row.", "",

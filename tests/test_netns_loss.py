@@ -1,10 +1,11 @@
 """Kernel-level packet loss (nftables ``numgen random``) between network namespaces.
 
 First the harness is proven with plain Zenoh pub/sub processes: the measured delivery rate
-follows the configured drop on UDP links, and on TCP links loss becomes delay. Then tether's
-links for lossy radio (agent.transport.zenoh_config.swarm_endpoints: a TCP link plus a QUIC
-link per pair) were measured with the same probe (below), and real tether agents on one TCP
-link per pair (as `tether launch`) run in namespaces with that loss (``test_agents_*``).
+follows the configured drop on UDP links, and on TCP links loss becomes delay. Then real
+tether agents run in namespaces with that loss (``test_agents_*``): as `tether launch` runs
+them, Zenoh on one TCP link per pair and states as UDP datagrams (agent.transport.datagrams),
+and, for comparison, with states on the TCP link too. Zenoh's own ways to a best-effort path
+(below, measured with the same probe) were not dependable enough to carry states.
 
 What Zenoh 1.10.2 does with kernel loss (measured with this harness):
 - UDP unicast (``udp/10.77.x.1:7447``): data samples are lost at the configured rate, but
@@ -184,23 +185,17 @@ def test_tcp_turns_kernel_drop_into_delay(loss, record_property):
 
 AGENT_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper9-fast.toml"
 LOSSY_DEAD_AFTER_S = 10.0
-"""dead_after of agents and monitor on lossy links [s]: well above the longest silence."""
-LOSSY_DURATION_S = 90.0
-"""How long a run at 30 % loss may take to meet [s] (meeting is asserted up to 30 %). On one
-TCP link per pair that time is heavy-tailed, as TCP back-off stalls whole streams (issue 15,
-the datagram path, is what would fix it): measured 15.6, 16.8, 18.4, 22.9, 32.3, 35.1,
-35.9 s here and once over 40 s in CI, against ~8.5 s at 0 %. Holding longer on stale states
-does not shorten it (``stale_after_ticks`` 20: 22.9 and 35.9 s), as the guard's growing
-uncertainty slows the robots instead."""
+"""dead_after of agents and monitor on lossy TCP-only links [s]: well above the longest silence."""
 
 
 def run_agents_with_kernel_loss(workdir: Path, loss: int, time_scale: float = 1.0,
                                 duration_s: float = 40.0, tcp_rto_min_ms: int | None = None,
-                                links: str = "tcp", dead_after_s: float | None = None) -> dict:
+                                links: str = "tcp+datagrams", dead_after_s: float | None = None) -> dict:
     """paper9-fast: 9 agents, each in its own namespace, every agent namespace dropping
     ``loss`` % of what it receives from the other agents (the monitor, the measuring
-    instrument, is exempt), from the start. Returns the table row (SwarmRun.summary) with
-    the kernel's counters: drops, and what got through over TCP and UDP."""
+    instrument, is exempt), from the start. ``links`` as SwarmRun's (default: states as UDP
+    datagrams, as `tether launch`). Returns the table row (SwarmRun.summary) with the
+    kernel's counters: drops, and what got through over TCP and UDP."""
     ids = list(load_scenario(AGENT_SCENARIO).ids())
     with netns.NetnsLab([*ids, "mon"], tcp_rto_min_ms=tcp_rto_min_ms) as lab:
         lab.set_loss(loss, ids, exempt=["mon"])
@@ -219,26 +214,38 @@ def run_agents_with_kernel_loss(workdir: Path, loss: int, time_scale: float = 1.
 
 @requires_netns
 @pytest.mark.parametrize("loss", [0, 10, 30, 50])
-def test_agents_in_namespaces_keep_links_under_kernel_loss(tmp_path, loss, record_property):
-    # Deployment settings for lossy links (docs/reliability.md): TCP's default 200 ms minimum
-    # retransmission timeout turns every lost segment into 2+ ticks of silence; with it,
-    # measured at 30 %: no link broken but no agreement in 40 s (2 runs of 2), and leases
-    # expiring; with `rto_min 20ms` on the routes: agreement in 24.6 s. And dead_after above
-    # the longest silence: at the 2 s default, 30 % loss on TCP made agents declare live
-    # neighbours dead (death by silence) 18 times in one run and drop those links.
-    row = run_agents_with_kernel_loss(tmp_path, loss, tcp_rto_min_ms=20 if loss else None,
-                                      dead_after_s=LOSSY_DEAD_AFTER_S if loss else None,
-                                      duration_s=LOSSY_DURATION_S if loss == 30 else 40.0)
+def test_agents_with_datagram_states_meet_under_kernel_loss(tmp_path, loss, record_property):
+    # As `tether launch` runs them, every setting at its default: Zenoh on TCP, states and
+    # beacons as UDP datagrams, so a lost state is just lost (the guard plans for that) and
+    # never holds back the next one. Measured here (one run each): 8.3, 8.8, 9.1, 10.5 s at
+    # 0, 10, 30, 50 %; on TCP alone 30 % took 15.6-35.9 s and 50 % never met in 40 s.
+    row = run_agents_with_kernel_loss(tmp_path, loss)
     print(json.dumps(row))
     record_property("netns_agents", json.dumps(row))
     assert row["links_broken"] == 0, row
     assert row["obstacle_hits"] == 0, row
     assert row["collisions"] == 0, row
-    assert row["udp_bytes_in"] == 0 and row["tcp_bytes_in"] > 0, row  # one TCP link per pair
+    assert row["one_sided_drops"] == [] and row["dead_declared"] == 0, row
+    assert row["connected_throughout"] is True, row
+    assert row["converged"], row
+    assert row["tcp_bytes_in"] > 0 and row["udp_bytes_in"] > 0, row  # Zenoh on TCP, states on UDP
     if loss:
         assert row["kernel_dropped"] > 0, row
-    if loss <= 30:
-        assert row["connected_throughout"] is True, row
-        assert row["converged"], row
-    # At 50 % each way, TCP back-off outlasts Zenoh's lease: agents may declare neighbours
-    # dead and drop those links (measured: connected_throughout False, no link broken).
+
+
+@requires_netns
+def test_agents_with_states_on_tcp_alone_keep_links_under_kernel_loss(tmp_path, record_property):
+    # States on Zenoh's TCP link (SwarmRun links "tcp", what `tether launch --multicast` and a
+    # deployment without [transport.datagrams] do), with the settings such links need: TCP's
+    # default 200 ms minimum retransmission timeout turns every lost segment into 2+ ticks of
+    # silence (with it, 30 %: no agreement in 40 s, 2 runs of 2; with rto_min 20 ms 24.6 s),
+    # and dead_after above the longest silence (at the 2 s default, 30 % loss made agents
+    # declare live neighbours dead 18 times in one run and drop those links). 10 % here:
+    # at 30 % the time to meet is heavy-tailed (15.6-35.9 s, once over 40 s in CI).
+    row = run_agents_with_kernel_loss(tmp_path, 10, tcp_rto_min_ms=20, links="tcp", dead_after_s=LOSSY_DEAD_AFTER_S)
+    print(json.dumps(row))
+    record_property("netns_agents_tcp", json.dumps(row))
+    assert row["links_broken"] == 0 and row["obstacle_hits"] == 0 and row["collisions"] == 0, row
+    assert row["udp_bytes_in"] == 0 and row["tcp_bytes_in"] > 0, row  # one TCP link per pair, nothing else
+    assert row["kernel_dropped"] > 0, row
+    assert row["connected_throughout"] is True and row["converged"], row

@@ -198,7 +198,8 @@ class NetnsLab:
     def _install_loss(self, node: str, percent: int, exempt: Sequence[str] = ()) -> None:
         if not 0 <= percent <= 100:
             raise ValueError("loss is a percentage 0-100")
-        rule = f"numgen random mod 100 < {percent} counter drop" if percent > 0 else "counter accept"
+        # No verdict at 0 %: what arrives still passes the protocol counters below.
+        rule = f"numgen random mod 100 < {percent} counter drop" if percent > 0 else "counter"
         if exempt:  # packets from these nodes (e.g. the measuring monitor) are never dropped
             rule = f"ip saddr != {{ {', '.join(self.address(n) for n in exempt)} }} {rule}"
         script = (
@@ -234,9 +235,13 @@ class NetnsLab:
         changed)."""
         text = self.ruleset(node)
         counts: dict[str, int] = {}
-        match = re.search(r"counter packets (\d+) bytes \d+ (drop|accept)", text)
+        match = re.search(r"counter packets (\d+) bytes \d+ drop", text)
         if match:
-            counts["dropped" if match.group(2) == "drop" else "accepted"] = int(match.group(1))
+            counts["dropped"] = int(match.group(1))
+        else:  # 0 %: the loss rule only counts
+            match = re.search(r'iifname "eth0" (?!meta l4proto)[^\n]*counter packets (\d+)', text)
+            if match:
+                counts["accepted"] = int(match.group(1))
         for proto, packets, size in re.findall(r"l4proto (tcp|udp) counter packets (\d+) bytes (\d+)", text):
             counts[f"{proto}_packets"], counts[f"{proto}_bytes"] = int(packets), int(size)
         return counts
