@@ -150,6 +150,9 @@ BLOCKED_FRACTION = 0.5
 TURNS = (-np.pi / 8, np.pi / 8, -np.pi / 4, np.pi / 4, -3 * np.pi / 8, 3 * np.pi / 8, -np.pi / 2, np.pi / 2)
 # Tie-break among the projection and the forward turns: clockwise first, the larger turn first.
 PREFERENCE = np.array([3, 4, 2, 5, 1, 6, 0])
+# cos and sin of each turn, as ``rotate`` computes them
+_TURN_COS = np.array([np.cos(angle) for angle in TURNS])
+_TURN_SIN = np.array([np.sin(angle) for angle in TURNS])
 # A command more than 90 degrees away from the one of the step in progress is at most this
 # fast while that one is faster [m/s] (``limit_turn``): no reversal at speed.
 TURN_SPEED = 0.2 * (1 - 1e-9)
@@ -362,7 +365,7 @@ class Motion:
 
 def _cap_length(vectors: np.ndarray, length: np.ndarray) -> np.ndarray:
     size = _norm(vectors)
-    return vectors * np.where(size > length, length / np.maximum(size, 1e-300), 1.0)[:, None]
+    return scale_rows(np.where(size > length, length / np.maximum(size, 1e-300), 1.0), vectors)
 
 
 def limit_turn(velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
@@ -371,10 +374,13 @@ def limit_turn(velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
     faster: a robot turns round by slowing down first, never by reversing at speed. Inside
     the acceleration disk whenever ``command`` is (a reversal needs |v| <= a h, so zero is in
     the disk), and every command between the brake and the result keeps to the same rule."""
-    reverse = (np.einsum("ij,ij->i", command, velocity) < 0) & (_norm(velocity) > TURN_SPEED)
-    if not np.any(reverse):
+    reverse = (dot_rows(command, velocity) < 0) & (_norm(velocity) > TURN_SPEED)
+    turning = np.flatnonzero(reverse)
+    if not turning.size:
         return command
-    return np.where(reverse[:, None], _cap_length(command, np.full(command.shape[0], TURN_SPEED)), command)
+    result = command.copy()
+    result[turning] = _cap_length(take_rows(command, turning), np.full(turning.shape[0], TURN_SPEED))
+    return result
 
 
 def _search(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, wanted: np.ndarray,
@@ -383,7 +389,7 @@ def _search(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, wante
     slowly, ``limit_turn``), searched from ``start`` (the brake): (feasible (N,), command (N, 2))."""
     end = limit_turn(velocity, accelerate_toward(velocity, wanted, motion.max_accel, motion.tick_s))
     feasible, s = segment_fraction(position, start, end, sets, motion.tick_s, motion.max_accel)
-    return feasible, start + s[:, None] * (end - start)
+    return feasible, start + scale_rows(s, end - start)
 
 
 def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, desired: np.ndarray,
@@ -401,16 +407,25 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     # whose reachable points all lie near a boundary still finds the part of them inside.
     projected = (project(position + h * desired, with_accel_disk(sets, position, velocity, motion.tick_s, motion.max_accel), reach)
                  - position) / h
-    # Turned clockwise first (a tie goes to the right: two bodies head-on pass each other).
-    targets = [projected] + [np.where(blocked[:, None], rotate(desired, angle), desired) for angle in TURNS]
-    copies = len(targets)
+    # Turned clockwise first (a tie goes to the right: two bodies head-on pass each other),
+    # all turns at once: ``rotate`` of each angle for the blocked robots, the desired command
+    # for the others.
+    copies = 1 + len(TURNS)
+    targets = np.empty((copies, n, 2))
+    targets[0] = projected
+    x, y = desired[:, 0], desired[:, 1]
+    targets[1:, :, 0] = np.where(blocked, _TURN_COS[:, None] * x - _TURN_SIN[:, None] * y, x)
+    targets[1:, :, 1] = np.where(blocked, _TURN_SIN[:, None] * x + _TURN_COS[:, None] * y, y)
     feasible, moved = _search(np.tile(position, (copies, 1)), np.tile(velocity, (copies, 1)),
                               np.tile(start, (copies, 1)),
-                              np.concatenate([_cap_length(t, length) for t in targets]),  # never faster than the law
+                              _cap_length(targets.reshape(-1, 2), np.tile(length, copies)),  # never faster than the law
                               tile(sets, n, copies), motion)
     feasible = feasible.reshape(copies, n)
     moved = moved.reshape(copies, n, 2)
-    progress = np.where(feasible, np.einsum("kij,ij->ki", moved, direction), -np.inf)
+    along = moved[:, :, 0] * direction[:, 0]
+    along += moved[:, :, 1] * direction[:, 1]
+    along += 0.0  # as np.einsum("kij,ij->ki", moved, direction)
+    progress = np.where(feasible, along, -np.inf)
     forward = progress[:-2]
     top = np.maximum(np.max(forward, axis=0), best_progress)
     # Among (nearly) equal progress the most clockwise turn wins: a robot whose progress one
@@ -442,22 +457,22 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     start = brake(velocity, a, h)
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h))
     feasible, s = segment_fraction(position, start, target, sets, h, a)
-    best = start + s[:, None] * (target - start)
+    best = start + scale_rows(s, target - start)
     _, direction = unit(desired)
-    progress = np.einsum("ij,ij->i", best, direction)
-    best_progress = np.where(feasible, progress, np.einsum("ij,ij->i", start, direction))
-    best = np.where(feasible[:, None], best, start)
-    short = np.nonzero((~feasible | (s < 1.0)) & ~sets.hold & np.any(desired != 0, axis=1))[0]
+    progress = dot_rows(best, direction)
+    best_progress = np.where(feasible, progress, dot_rows(start, direction))
+    best = where_rows(feasible, best, start)
+    short = np.flatnonzero((~feasible | (s < 1.0)) & ~sets.hold & ((desired[:, 0] != 0) | (desired[:, 1] != 0)))
     if short.size:
-        target_progress = np.einsum("ij,ij->i", target[short], direction[short])
-        best[short] = _best_candidate(position[short], velocity[short], start[short], desired[short],
-                                      subset(sets, short), motion, best[short], best_progress[short],
-                                      target_progress)
+        target_progress = dot_rows(take_rows(target, short), take_rows(direction, short))
+        best[short] = _best_candidate(take_rows(position, short), take_rows(velocity, short), take_rows(start, short),
+                                      take_rows(desired, short), subset(sets, short), motion, take_rows(best, short),
+                                      take_rows(best_progress, short), target_progress)
     ok = inside(position, best, sets, h, a) & ~sets.hold
-    ok &= ~((np.einsum("ij,ij->i", best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
+    ok &= ~((dot_rows(best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
     if math.isfinite(a):
         ok &= _norm(best - velocity) <= a * h * (1 + 1e-9) + 1e-12
-    return np.where(ok[:, None], best, start)
+    return where_rows(ok, best, start)
 
 
 def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "ControllerSettings") -> np.ndarray:

@@ -91,20 +91,22 @@ def subset(sets: Constraints, robots: np.ndarray) -> Constraints:
     n = sets.hold.shape[0]
     renumber = np.full(n, -1, dtype=np.intp)
     renumber[robots] = np.arange(robots.shape[0])
-    disk = renumber[sets.disk_owner] >= 0
-    plane = renumber[sets.plane_owner] >= 0
-    blocking = renumber[sets.blocking_owner] >= 0
+    disk_number = take_rows(renumber, sets.disk_owner)
+    plane_number = take_rows(renumber, sets.plane_owner)
+    blocking_number = take_rows(renumber, sets.blocking_owner)
+    disk = np.flatnonzero(disk_number >= 0)
+    plane = np.flatnonzero(plane_number >= 0)
     return Constraints(
-        disk_owner=renumber[sets.disk_owner[disk]],
-        disk_center=sets.disk_center[disk],
-        disk_radius=sets.disk_radius[disk],
-        disk_reach=sets.disk_reach_or_zero()[disk],
-        plane_owner=renumber[sets.plane_owner[plane]],
-        plane_normal=sets.plane_normal[plane],
-        plane_offset=sets.plane_offset[plane],
-        plane_reach=sets.plane_reach_or_zero()[plane],
-        hold=sets.hold[robots],
-        blocking_owner=renumber[sets.blocking_owner[blocking]],
+        disk_owner=take_rows(disk_number, disk),
+        disk_center=take_rows(sets.disk_center, disk),
+        disk_radius=take_rows(sets.disk_radius, disk),
+        disk_reach=take_rows(sets.disk_reach_or_zero(), disk),
+        plane_owner=take_rows(plane_number, plane),
+        plane_normal=take_rows(sets.plane_normal, plane),
+        plane_offset=take_rows(sets.plane_offset, plane),
+        plane_reach=take_rows(sets.plane_reach_or_zero(), plane),
+        hold=take_rows(sets.hold, robots),
+        blocking_owner=blocking_number[blocking_number >= 0],
     )
 
 
@@ -128,12 +130,13 @@ def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray)
         linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
         first = np.where(linear, -qc / (2.0 * qb), t / qa)
         second = np.where(linear, first, qc / t)
-        roots = np.stack([first, second], axis=1)
-        valid = np.isfinite(roots) & ((disc >= 0) | linear)[:, None]
-        valid &= (a[:, None] - b[:, None] * roots) >= -1e-12 * (np.abs(a) + np.abs(b) + 1.0)[:, None]
-        valid &= (roots >= 0.0) & (roots <= 1.0)
-    low_root = np.min(np.where(valid, roots, np.inf), axis=1)
-    high_root = np.max(np.where(valid, roots, -np.inf), axis=1)
+        real = (disc >= 0) | linear
+        floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
+        # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1]
+        valid_first = np.isfinite(first) & real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
+        valid_second = np.isfinite(second) & real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
+    low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
+    high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
     lo = np.where(f0 <= 0, 0.0, np.minimum(low_root, np.where(f1 <= 0, 1.0, np.inf)))
     hi = np.where(f1 <= 0, 1.0, np.maximum(high_root, np.where(f0 <= 0, 0.0, -np.inf)))
     return lo, hi
@@ -171,14 +174,14 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
     with np.errstate(invalid="ignore", divide="ignore"):
         knee = np.where((speed_start < free) & (speed_end > free),
                         (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
-    split = knee > 0
-    # After the knee: beta rises from 0 at the knee to beta_end at s = 1 (chord); without one,
-    # the chord from beta_start to beta_end.
-    with np.errstate(invalid="ignore", divide="ignore"):
+        split = knee > 0
+        # After the knee: beta rises from 0 at the knee to beta_end at s = 1 (chord); without one,
+        # the chord from beta_start to beta_end.
         slope = np.where(split, beta_end / np.where(split, 1.0 - knee, 1.0), beta_end - beta_start)
     offset = np.where(split, -slope * knee, beta_start)  # beta bound = offset + slope s
     # A constraint that holds at both ends holds along the whole segment (it is convex in u):
-    # only the others are solved.
+    # only the others are solved. A reach constraint whose segment has a knee is solved on
+    # both pieces (beta = 0 before the knee), in the same batch.
     if sets.disk_owner.size:
         reach_all = sets.disk_reach_or_zero()
         radius_all = sets.disk_radius - EPS
@@ -192,13 +195,18 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
             o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
             p0 = take_rows(x_start, o) - take_rows(sets.disk_center, active)
             p1 = take_rows(x_end, o) - take_rows(x_start, o)
-            low, high = _disk_interval(p0, p1, radius - reach * offset[o], reach * slope[o])
-            low = np.where(split[o], np.maximum(low, knee[o]), low)
-            cut = split[o] & (reach > 0)
-            if np.any(cut):
-                first_low, first_high = _disk_interval(p0[cut], p1[cut], radius[cut], np.zeros(int(cut.sum())))
-                first_high = np.minimum(first_high, knee[o][cut])
-                low[cut], high[cut] = _hull(first_low, first_high, low[cut], high[cut])
+            split_o, knee_o = take_rows(split, o), take_rows(knee, o)
+            cut = np.flatnonzero(split_o & (reach > 0))
+            count = active.size
+            low, high = _disk_interval(np.concatenate([p0, take_rows(p0, cut)]),
+                                       np.concatenate([p1, take_rows(p1, cut)]),
+                                       np.concatenate([radius - reach * take_rows(offset, o), take_rows(radius, cut)]),
+                                       np.concatenate([reach * take_rows(slope, o), np.zeros(cut.size)]))
+            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            low = np.where(split_o, np.maximum(low, knee_o), low)
+            if cut.size:
+                first_high = np.minimum(first_high, take_rows(knee_o, cut))
+                low[cut], high[cut] = _hull(first_low, first_high, take_rows(low, cut), take_rows(high, cut))
             np.maximum.at(lo, o, low)
             np.minimum.at(hi, o, high)
     if sets.plane_owner.size:
@@ -212,13 +220,17 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         if active.size:
             o, reach = take_rows(o_all, active), take_rows(reach_all, active)
             n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
-            low, high = _plane_interval(n0 + reach * offset[o], n1 + reach * (offset[o] + slope[o]))
-            low = np.where(split[o], np.maximum(low, knee[o]), low)
-            cut = split[o] & (reach > 0)
-            if np.any(cut):
-                first_low, first_high = _plane_interval(n0[cut], n1[cut])
-                first_high = np.minimum(first_high, knee[o][cut])
-                low[cut], high[cut] = _hull(first_low, first_high, low[cut], high[cut])
+            offset_o, split_o, knee_o = take_rows(offset, o), take_rows(split, o), take_rows(knee, o)
+            cut = np.flatnonzero(split_o & (reach > 0))
+            count = active.size
+            low, high = _plane_interval(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
+                                        np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
+                                                        take_rows(n1, cut)]))
+            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            low = np.where(split_o, np.maximum(low, knee_o), low)
+            if cut.size:
+                first_high = np.minimum(first_high, take_rows(knee_o, cut))
+                low[cut], high[cut] = _hull(first_low, first_high, take_rows(low, cut), take_rows(high, cut))
             np.maximum.at(lo, o, low)
             np.minimum.at(hi, o, high)
     feasible = lo <= hi
@@ -266,30 +278,31 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     if owner.size == 0:
         return points
     reach = np.zeros(n) if reach is None else reach
-    disk_radius = sets.disk_radius - sets.disk_reach_or_zero() * reach[sets.disk_owner]
-    plane_offset = sets.plane_offset - sets.plane_reach_or_zero() * reach[sets.plane_owner]
+    disk_limit = (sets.disk_radius - sets.disk_reach_or_zero() * take_rows(reach, sets.disk_owner)) - 2 * EPS
+    plane_limit = (sets.plane_offset - sets.plane_reach_or_zero() * take_rows(reach, sets.plane_owner)) - 2 * EPS
     y = points.copy()
     for _ in range(rounds):
-        disk_offset = y[sets.disk_owner] - sets.disk_center
-        disk_distance, disk_unit = unit(disk_offset)
-        disk_violation = disk_distance - (disk_radius - 2 * EPS)
-        plane_violation = np.einsum("ij,ij->i", sets.plane_normal, y[sets.plane_owner]) - (plane_offset - 2 * EPS)
+        disk_distance, disk_unit = unit(take_rows(y, sets.disk_owner) - sets.disk_center)
+        disk_violation = disk_distance - disk_limit
+        plane_violation = dot_rows(sets.plane_normal, take_rows(y, sets.plane_owner)) - plane_limit
         violation = np.concatenate([disk_violation, plane_violation])
-        worst = np.full(n, 0.0)
+        worst = np.zeros(n)
         np.maximum.at(worst, owner, violation)
-        candidates = np.nonzero((violation > 0) & (violation == worst[owner]))[0]
+        candidates = np.flatnonzero((violation > 0) & (violation == take_rows(worst, owner)))
         if candidates.size == 0:
             break
         pick = np.full(n, -1, dtype=np.intp)
-        pick[owner[candidates]] = candidates  # one most violated constraint per robot
+        pick[take_rows(owner, candidates)] = candidates  # one most violated constraint per robot
         chosen = pick[pick >= 0]
-        correction = np.empty((chosen.shape[0], 2))
+        moved = take_rows(owner, chosen)
         is_disk = chosen < k
         disk_index = chosen[is_disk]
-        correction[is_disk] = -disk_violation[disk_index, None] * disk_unit[disk_index]
         plane_index = chosen[~is_disk] - k
-        correction[~is_disk] = -plane_violation[plane_index, None] * sets.plane_normal[plane_index]
-        y[owner[chosen]] += correction
+        correction = np.empty((chosen.shape[0], 2))
+        correction[is_disk] = scale_rows(-take_rows(disk_violation, disk_index), take_rows(disk_unit, disk_index))
+        correction[~is_disk] = scale_rows(-take_rows(plane_violation, plane_index),
+                                          take_rows(sets.plane_normal, plane_index))
+        y[moved] = take_rows(y, moved) + correction
     return y
 
 
