@@ -1,14 +1,22 @@
 """Simulator speed vs swarm size: steps per second of ``sim.world.World.step`` for
 N = 10, 100, 1000, 10000 robots scattered so each has about 6 neighbours.
 
-    .venv/bin/python bench/sim_scale.py [--sizes 10,100,1000,10000] [--seconds 3] [--variants paper:off,fast:off,fast:on]
-        [--write docs/benchmarks.md]
+    .venv/bin/python bench/sim_scale.py [--sizes 10,100,1000,10000] [--seconds 3] [--horizon 200]
+        [--variants paper:off,fast:off,fast:on] [--write docs/benchmarks.md]
 
 Prints a table; with --write, replaces its section of docs/benchmarks.md.
 Steps per second are per second of this process's CPU time (one core; on a shared machine
 the wall clock also counts the time other processes had the CPU), with the wall-clock rate
 beside it. The controller is the scenarios' (gain 5, max_accel 2 m/s^2, margin 0.01 m).
 Targets: N = 1000 at >= 100 steps/s (issue 2); guarded fast at >= 300 steps/s (issue 14).
+
+The robots gather, so a scene's links grow as it runs (1000 guarded robots: 6 neighbours
+each at the start, 20 after 200 steps, 70 after 1000): a row that ran for a fixed time would
+measure a heavier scene the faster the code is. Each row therefore measures whole runs of
+the scene's first ``--horizon`` steps (the world reset between runs, not timed) until
+``--seconds`` of CPU time have passed, and reports the mean neighbours over the steps it
+measured. ``--horizon 0``: one run for ``--seconds``, however far the scene gets (the
+method before 2026-12-16).
 """
 from __future__ import annotations
 
@@ -40,7 +48,10 @@ def scattered_positions(robot_count: int, rng: np.random.Generator) -> np.ndarra
     return rng.uniform(0.0, side_m, size=(robot_count, 2))
 
 
-def measure(robot_count: int, settings: ControllerSettings, seconds: float, obstacles: int = 4) -> dict:
+def measure(robot_count: int, settings: ControllerSettings, seconds: float, horizon: int = 200,
+            obstacles: int = 4) -> dict:
+    """One row: steps/s of CPU and wall time over whole runs of the first ``horizon`` steps
+    (0: one run for ``seconds``), and the mean directed links per robot over those steps."""
     rng = np.random.default_rng(robot_count)
     positions = scattered_positions(robot_count, rng)
     side_m = COMM_RANGE_M * np.sqrt(np.pi * robot_count / NEIGHBOURS)
@@ -53,15 +64,23 @@ def measure(robot_count: int, settings: ControllerSettings, seconds: float, obst
                          sensing_range=COMM_RANGE_M, packet_loss=0.1)
     world = World(config, positions, np.zeros(positions.shape[0]), seed=1)
     world.step()  # warm-up
-    degree = world.state.edge_owner.shape[0] / positions.shape[0]
-    steps, started, cpu_started = 0, time.perf_counter(), time.process_time()
-    while time.process_time() - cpu_started < seconds or steps < 3:
-        world.step()
-        steps += 1
-    elapsed = time.perf_counter() - started
-    cpu = time.process_time() - cpu_started
-    return {"robots": positions.shape[0], "neighbours": degree, "steps_per_s": steps / cpu,
-            "ms_per_step": 1000 * cpu / steps, "wall_steps_per_s": steps / elapsed}
+    world.reset()
+    steps, links, cpu, elapsed = 0, 0, 0.0, 0.0
+    while True:
+        started, cpu_started = time.perf_counter(), time.process_time()
+        run = 0
+        while (horizon and run < horizon) or (not horizon and time.process_time() - cpu_started < seconds):
+            world.step()
+            run += 1
+            links += world.state.edge_owner.shape[0]
+        cpu += time.process_time() - cpu_started
+        elapsed += time.perf_counter() - started
+        steps += run
+        if not horizon or cpu >= seconds:
+            break
+        world.reset()
+    return {"robots": positions.shape[0], "neighbours": links / steps / positions.shape[0],
+            "steps_per_s": steps / cpu, "ms_per_step": 1000 * cpu / steps, "wall_steps_per_s": steps / elapsed}
 
 
 def render_markdown(rows: list[dict], note: str) -> str:
@@ -86,7 +105,9 @@ def write_section(path: Path, section: str) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10,100,1000,10000")
-    parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per row [s]")
+    parser.add_argument("--seconds", type=float, default=3.0, help="least CPU time measured per row [s]")
+    parser.add_argument("--horizon", type=int, default=200,
+                        help="steps of each measured run from the scene's start (0: one run of --seconds)")
     parser.add_argument("--variants", default="paper:off,fast:off,fast:on",
                         help="comma-separated law:guard rows to measure (guard on or off)")
     parser.add_argument("--write", type=Path, help="replace this benchmark's section of a markdown file")
@@ -106,7 +127,7 @@ def main() -> int:
         task = progress.add_task("measuring", total=len(sizes) * len(variants))
         for law, guard in variants:
             for size in sizes:
-                row = measure(size, replace(base, law=law, guard=guard), args.seconds)
+                row = measure(size, replace(base, law=law, guard=guard), args.seconds, args.horizon)
                 rows.append({"law": law, "guard": "on" if guard else "off", **row})
                 progress.advance(task)
     table = Table(title="World.step speed (one process, one core)")
@@ -121,7 +142,11 @@ def main() -> int:
             f"on {platform.processor() or platform.machine()}, {os.cpu_count()} cores (load average {load:.1f} at the "
             f"end), Python {platform.python_version()}; 4 obstacles, 10 % packet loss, dt 0.1 s, gain 5, max_accel "
             "2 m/s^2. Steps per second of the process's CPU time (one core); the wall-clock rate beside it. "
-            "Targets: 1000 robots at >= 100 steps/s; guarded fast at >= 300 steps/s.")
+            + (f"Each row: whole runs of the scene's first {args.horizon} steps (the robots gather, so the links "
+               "grow as a run goes on; mean neighbours over the measured steps), at least "
+               f"{args.seconds:g} s of CPU. " if args.horizon else
+               f"Each row: one run of {args.seconds:g} s of CPU from the scene's start. ")
+            + "Targets: 1000 robots at >= 100 steps/s; guarded fast at >= 300 steps/s.")
     if args.write:
         write_section(args.write, render_markdown(rows, note))
     return 0
