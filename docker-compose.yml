@@ -27,7 +27,10 @@
 #                       scenario's packet_loss); docker-compose.faults.yml sets 0.3
 #   TETHER_INSECURE     1: no keys (default: the monitor makes a key per robot and the roster
 #                       for the run in the `keys` tmpfs; every message signed and verified)
-# Networking: every node connects to the router (tcp/router:7447), multicast scouting off.
+#   TETHER_DATAGRAM_PORT  UDP port of the agents' datagram states (default 7450; off: states
+#                       over Zenoh through the router)
+# Networking: every node connects to the router (tcp/router:7447), multicast scouting off;
+# the agents also send their states to each other as UDP datagrams (r1:7450, ...).
 # Logs: one JSON object per line on stderr, each naming its robot ("robot": "r3").
 
 x-node: &node
@@ -39,6 +42,7 @@ x-node: &node
     TETHER_START_S: ${TETHER_START_S:-10}
     TETHER_DROP: ${TETHER_DROP:-}
     TETHER_INSECURE: ${TETHER_INSECURE:-}
+    TETHER_DATAGRAM_PORT: ${TETHER_DATAGRAM_PORT:-}
   volumes:
     - ./deploy/compose-node.sh:/opt/compose/node.sh:ro
     - ./scenarios:/work/scenarios:ro

@@ -37,6 +37,10 @@
 #                    /keys/roster.toml` releases an e-stop. One volume for every container of one
 #                    host's demo stack; a real fleet gives each robot only its own key.
 #   TETHER_INSECURE  1: no keys, nothing signed or verified (an experiment; loud in the logs)
+#   TETHER_DATAGRAM_PORT  agents send their states to each other as UDP datagrams on this port
+#                    (default 7450; each robot's peers are the other robots' service names),
+#                    so a lost state stays lost (docs/design.md, Wire format); "off": states
+#                    ride Zenoh through the router
 set -euo pipefail
 
 die() { echo "compose-node: error: $*" >&2; exit 2; }
@@ -84,9 +88,20 @@ if [[ "$role" == agent ]]; then
     done
     drop=()
     [[ -z "${TETHER_DROP:-}" ]] || drop=(--drop "$TETHER_DROP")
+    datagrams=()
+    port="${TETHER_DATAGRAM_PORT:-7450}"
+    if [[ "$port" != off ]]; then
+        [[ "$port" =~ ^[0-9]+$ ]] && ((port >= 1 && port <= 65535)) ||
+            die "TETHER_DATAGRAM_PORT must be a port in [1, 65535] or off, got '$port'"
+        read -r -a peers < <(python -c 'import sys, tomllib
+s = tomllib.load(open(sys.argv[1], "rb"))
+print(" ".join(r["id"] + ":" + sys.argv[3] for r in s["robots"] if r["id"] != sys.argv[2]))' "$SCENARIO" "$id" "$port")
+        datagrams=(--datagram-listen "0.0.0.0:$port")
+        ((${#peers[@]} == 0)) || datagrams+=(--datagram-peers "${peers[@]}")
+    fi
     # shellcheck disable=SC2046 # word splitting of trust's flags is intended
     exec tether agent --scenario "$SCENARIO" --id "$id" --swarm "$SWARM" --t0 "$t0" \
-        --connect "$ROUTER" ${drop[@]+"${drop[@]}"} $(trust "$id")
+        --connect "$ROUTER" ${drop[@]+"${drop[@]}"} ${datagrams[@]+"${datagrams[@]}"} $(trust "$id")
 fi
 
 # --- monitor ---------------------------------------------------------------------------

@@ -219,10 +219,15 @@ def test_every_container_stops(plain):
 
 def test_logs_are_json_lines_naming_the_robot(plain):
     check_logs(plain)
-    # Without the overlay the fault layer drops nothing.
+    # Without the overlay the fault layer drops nothing. States arrive as datagrams from the
+    # other robots' containers (compose-node.sh: TETHER_DATAGRAM_PORT), none unresolved or refused.
     for robot in AGENTS:
         stopped = stopped_event(plain, robot)
         assert stopped["states_received"] > 0 and not stopped["injected_drops"].get("drop"), stopped
+        datagrams = stopped.get("datagrams", {})
+        assert datagrams.get("received", 0) >= stopped["states_received"] > 0, stopped
+        assert datagrams.get("sent", 0) > 0 and not datagrams.get("unresolved") and not datagrams.get("send_failed"), stopped
+        assert not datagrams.get("malformed") and not stopped["rejected"], stopped
 
 
 def test_no_leftovers(plain):
