@@ -118,6 +118,14 @@ def zenoh_options(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "datagram_peers", None) and not getattr(args, "datagram_listen", None):
         raise InputError("--datagram-peers needs --datagram-listen HOST:PORT")
     if getattr(args, "datagram_listen", None):
+        from agent.transport.datagrams import parse_address
+
+        for flag, addresses in (("--datagram-listen", [args.datagram_listen]), ("--datagram-peers", args.datagram_peers)):
+            for address in addresses:
+                try:
+                    parse_address(address)
+                except ValueError as error:
+                    raise InputError(f"{flag}: {error}") from None
         given["datagrams"] = {"listen": args.datagram_listen, "peers": tuple(args.datagram_peers)}
     return given
 
@@ -248,7 +256,7 @@ def _agent(parser: argparse.ArgumentParser) -> None:
         parser, mode_help="Zenoh mode (default: the config's, or peer); client: through the router(s) of --connect",
         scouting_help="find peers by UDP multicast (default: the config's; for --scenario, on unless "
                       "--connect or --listen is given)")
-    group = parser.add_argument_group("datagram states (docs/design.md, Links)")
+    group = parser.add_argument_group("datagram states (docs/design.md, Wire format)")
     group.add_argument("--datagram-listen", metavar="HOST:PORT",
                        help="receive states and beacons as UDP datagrams here instead of over Zenoh "
                             "(default: the config's [transport.datagrams], else Zenoh)")

@@ -195,7 +195,7 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
 
     # One TCP link per pair for Zenoh (a killed agent's socket closes at once) and, on the
     # same port number, a UDP socket per agent for datagram states: a lost state stays lost
-    # instead of holding back the next ones (docs/design.md, Links). The last port is the
+    # instead of holding back the next ones (docs/design.md, Wire format). The last port is the
     # monitor's (Zenoh only: it reads the states published there).
     ports = free_dual_ports(len(ids) + 1)
     endpoints = [swarm_endpoints("127.0.0.1", port)[0] for port in ports]

@@ -78,6 +78,20 @@ def test_a_bad_zenoh_option_is_named_by_its_flag():
     assert lines[1].startswith("--lease: ")
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--datagram-peers", "127.0.0.1:9"], "--datagram-peers needs --datagram-listen HOST:PORT"),
+    (["--datagram-listen", "127.0.0.1"], "--datagram-listen: datagram address '127.0.0.1' is not of the form HOST:PORT"),
+    (["--datagram-listen", "0.0.0.0:1", "--datagram-peers", "p2:99999"],
+     "--datagram-peers: datagram address 'p2:99999': port must be in [0, 65535], got 99999"),
+])
+def test_bad_datagram_flags_fail_with_one_line_naming_the_flag(flags, message):
+    completed = subprocess.run([sys.executable, "-m", "agent.cli", "agent", "--scenario", "scenarios/paper3.toml",
+                                "--id", "p1", "--insecure", *flags], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert completed.returncode == 2, completed.stderr
+    assert completed.stderr.startswith("tether agent: ") and completed.stderr.count("\n") == 1, completed.stderr
+    assert message in completed.stderr, completed.stderr
+
+
 def test_key_value_options():
     assert [parse_value(text) for text in ("7", "0.5", "TRUE", "false", "can0")] == [7, 0.5, True, False, "can0"]
     assert parse_key_values(["port=43113", "fd=true"], "--bus-option") == {"port": 43113, "fd": True}

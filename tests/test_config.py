@@ -35,6 +35,7 @@ def test_example_robot_config_is_valid():
     config = load_agent_config(EXAMPLE)
     assert config.id == "r1" and config.swarm == "yard"
     assert config.transport.connect == ("tcp/10.0.0.1:7447",)
+    assert config.transport.datagrams.listen == "0.0.0.0:7450" and len(config.transport.datagrams.peers) == 3
     assert config.controller_settings().guard is True
     centers, radii = config.obstacle_arrays()
     assert centers.shape == (1, 2) and radii.tolist() == [0.5]
@@ -59,6 +60,9 @@ def test_minimal_config_takes_the_documented_defaults(tmp_path):
         (MINIMAL + "gather_fraction = 1.5\n", "gather_fraction"),
         (MINIMAL.replace('id = "r1"', 'id = "r/1"'), "id"),
         (MINIMAL + "[transport]\nconnect = ['localhost']\n", "transport.connect"),
+        (MINIMAL + "[transport.datagrams]\nlisten = '0.0.0.0'\n", "transport.datagrams.listen"),
+        (MINIMAL + "[transport.datagrams]\nlisten = '0.0.0.0:1'\npeers = ['a:1', 'a:1']\n", "transport.datagrams.peers"),
+        (MINIMAL + "[transport.datagrams]\npeers = ['a:1']\n", "transport.datagrams.listen"),
         (MINIMAL + "[hal]\nbackend = 'warp-drive'\n", "hal.backend"),
         (MINIMAL.replace('swarm = "yard"\n', ""), "swarm"),
     ],
