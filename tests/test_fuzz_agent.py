@@ -1,7 +1,9 @@
 """Thousands of malformed and hostile payloads at a running agent's state keys, over real
-Zenoh: the agent (a real `tether agent` process, verifying signatures against the roster)
-keeps its tick rate and counts every one: unsigned, forged and unknown senders before their
-body is read, and bad bodies signed with a real robot's key behind the signature check.
+Zenoh, and as datagram frames at its UDP port (agent.transport.datagrams): the agent (a real
+`tether agent` process, verifying signatures against the roster) keeps its tick rate and
+counts every one: unsigned, forged and unknown senders before their body is read, bad bodies
+signed with a real robot's key behind the signature check, and datagrams that are no frame,
+another swarm's or claim to be its own.
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ import pytest
 from agent.identity import SigningIdentity, load_key, make_fleet, seal
 from agent.messages import MAX_PAYLOAD_BYTES, REJECTION_REASONS, StateMessage
 from agent.transport.keys import state_key
-from sim.processes import free_ports, read_events
+from agent.transport.datagrams import encode_frame
+from sim.processes import free_dual_ports, read_events
 
 pytestmark = pytest.mark.integration
 
@@ -90,7 +93,28 @@ def hostile_payloads(rng: random.Random, count_per_kind: int, swarm: str, keys: 
     return items
 
 
-def test_hostile_payloads_are_all_counted_and_the_tick_rate_holds(tmp_path):
+def send_datagrams(port: int, swarm: str, items: list[tuple[str, bytes, str]]) -> Counter[str]:
+    """Each payload in a frame naming its sender, at ``port``, then frames that are not the
+    swarm's: garbage, another swarm's, ones claiming to be the agent itself. Paced (a burst
+    larger than the socket's buffer would be lost in the kernel, uncounted). Returns what
+    the agent should count under ``datagrams``."""
+    import socket
+
+    rng = random.Random(5)
+    extra = ([b"\x00" + bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 40))) for _ in range(100)]
+             + [encode_frame("not-" + swarm, "p2", False, payload) for _, payload, _ in items[:50]]
+             + [encode_frame(swarm, "p1", False, payload) for _, payload, _ in items[:50]])
+    frames = [encode_frame(swarm, robot, False, payload) for robot, payload, _ in items] + extra
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        for index, frame in enumerate(frames):
+            sender.sendto(frame, ("127.0.0.1", port))
+            if index % 20 == 19:
+                time.sleep(0.002)
+    return Counter(received=len(frames), malformed=100, other_swarm=50, own=50)
+
+
+@pytest.mark.parametrize("path", ["zenoh", "datagrams"])
+def test_hostile_payloads_are_all_counted_and_the_tick_rate_holds(tmp_path, path):
     import zenoh
 
     from agent.transport import TransportConfig, Transport, build_zenoh_config, state_key
@@ -98,19 +122,23 @@ def test_hostile_payloads_are_all_counted_and_the_tick_rate_holds(tmp_path):
     swarm = f"fuzz-{os.getpid()}-{int(time.time())}"
     fleet = make_fleet(tmp_path / "keys", ["p1", "p2", "p3"])  # the agent p1 verifies against this roster
     keys = {robot: load_key(fleet.key(robot)) for robot in ("p2", "p3")}
-    agent_port, fuzzer_port = free_ports(2)
+    agent_port, fuzzer_port = free_dual_ports(2)  # the agent's UDP port has its TCP port's number
     ticks = 80  # 8 s at 10 Hz
     t0 = math.ceil(time.time() + 3.0)
     log = tmp_path / "p1.log"
     agent = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "agent", "--scenario", str(ROOT / "scenarios/paper3.toml"), "--id", "p1",
          "--swarm", swarm, "--t0", str(t0), "--ticks", str(ticks), "--listen", f"tcp/127.0.0.1:{agent_port}",
-         "--connect", f"tcp/127.0.0.1:{fuzzer_port}", "--key", str(fleet.key("p1")), "--roster", str(fleet.roster)],
+         "--connect", f"tcp/127.0.0.1:{fuzzer_port}", "--key", str(fleet.key("p1")), "--roster", str(fleet.roster),
+         *(["--datagram-listen", f"127.0.0.1:{agent_port}"] if path == "datagrams" else [])],
         cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, process_group=0,
     )
     rng = random.Random(4)
     items = hostile_payloads(rng, 200, swarm, keys)
+    if path == "datagrams":  # no UDP datagram holds more than 65 507 bytes: oversize cannot be sent
+        items = [item for item in items if item[2] != "oversize"]
     expected = Counter(outcome for _, _, outcome in items)
+    expected_datagrams: Counter[str] = Counter()
     try:
         config = TransportConfig(listen=(f"tcp/127.0.0.1:{fuzzer_port}",), connect=(f"tcp/127.0.0.1:{agent_port}",),
                                  multicast_scouting=False)
@@ -121,15 +149,19 @@ def test_hostile_payloads_are_all_counted_and_the_tick_rate_holds(tmp_path):
                 time.sleep(0.05)
             while time.time() < t0 + 1.0:  # blast while the loop runs
                 time.sleep(0.05)
-            session = observer.session
-            publishers = {
-                robot: session.declare_publisher(state_key(swarm, robot), congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 reliability=zenoh.Reliability.RELIABLE)
-                for robot in ("p2", "p3", "p4")
-            }
             started = time.monotonic()
-            for robot, payload, _ in items:
-                publishers[robot].put(payload)
+            if path == "datagrams":
+                expected_datagrams = send_datagrams(agent_port, swarm, items)
+            else:
+                session = observer.session
+                publishers = {
+                    robot: session.declare_publisher(state_key(swarm, robot),
+                                                     congestion_control=zenoh.CongestionControl.BLOCK,
+                                                     reliability=zenoh.Reliability.RELIABLE)
+                    for robot in ("p2", "p3", "p4")
+                }
+                for robot, payload, _ in items:
+                    publishers[robot].put(payload)
             blast_s = time.monotonic() - started
             print(f"sent {len(items)} payloads in {blast_s:.2f} s")
             assert agent.wait(ticks * 0.1 + 30) == 0
@@ -152,6 +184,10 @@ def test_hostile_payloads_are_all_counted_and_the_tick_rate_holds(tmp_path):
     assert (rejected["undecodable"] + rejected["unsigned"] - expected["unsigned"]
             == expected["undecodable"] + expected["random"])
     assert stopped["callback_errors"] == 0
+    if path == "datagrams":  # and every datagram that was no state of this swarm's peers was counted
+        datagrams = stopped["datagrams"]
+        for counter in ("received", "malformed", "other_swarm", "own"):
+            assert datagrams.get(counter, 0) == expected_datagrams[counter], (counter, datagrams)
     # The loop kept its rate: every tick ran, none skipped, starts on time (generous bound).
     assert stopped["ticks"] == ticks
     assert stopped["skipped_ticks"] == 0
