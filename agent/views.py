@@ -120,6 +120,14 @@ def scale_rows(factor: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     return result
 
 
+def divide_rows(vectors: np.ndarray, divisor: np.ndarray) -> np.ndarray:
+    """``vectors / divisor[:, None]``: each row of ``vectors`` (E, 2) divided by ``divisor`` (E,)."""
+    result = np.empty((divisor.shape[0], 2))
+    np.divide(vectors[:, 0], divisor, out=result[:, 0])
+    np.divide(vectors[:, 1], divisor, out=result[:, 1])
+    return result
+
+
 def dot_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """``np.einsum("ij,ij->i", first, second)`` for (E, 2) arrays: row-wise dot products
     (einsum sums into a zero, so a product sum of -0 is +0: the trailing + 0.0)."""

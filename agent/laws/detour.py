@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from agent.views import segment_sum
+from agent.views import divide_rows, dot_rows, norm_rows, scale_rows, segment_sum, take_rows, where_rows
 
 #: The common direction a target inside an obstacle leaves it by (unit; any fixed direction
 #: off the scene axes would do).
@@ -52,13 +52,14 @@ def leave_obstacles(target: np.ndarray, owner: np.ndarray, centre: np.ndarray, r
     point = target.copy()
     g = EXIT_DIRECTION
     for _ in range(MERGE_ROUNDS):
-        offset = centre - point[owner]
+        offset = centre - take_rows(point, owner)
         along = offset @ g
-        inside = np.einsum("ij,ij->i", offset, offset) < radius * radius
-        if not np.any(inside):
+        offset_sq = dot_rows(offset, offset)
+        inside = offset_sq < radius * radius
+        if not inside.any():
             break
         # the far crossing of the line point + s g with the circle
-        exit_s = along + np.sqrt(np.maximum(along * along - (np.einsum("ij,ij->i", offset, offset) - radius * radius), 0.0))
+        exit_s = along + np.sqrt(np.maximum(along * along - (offset_sq - radius * radius), 0.0))
         step = _segment_max(owner[inside], exit_s[inside] + 1e-6, n, 0.0)
         point = point + step[:, None] * g
     return point
@@ -72,17 +73,17 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
     robot's position."""
     n = position.shape[0]
     offset = target - position
-    distance = np.linalg.norm(offset, axis=1)
+    distance = norm_rows(offset)
     heading = np.arctan2(offset[:, 1], offset[:, 0])
-    direction = np.where(distance[:, None] > 0, offset / np.maximum(distance, 1e-300)[:, None], 0.0)
+    direction = where_rows(distance > 0, divide_rows(offset, np.maximum(distance, 1e-300)), 0.0)
     if owner.size == 0:
         return direction
-    towards = centre - position[owner]
-    far = np.linalg.norm(towards, axis=1)
+    towards = centre - take_rows(position, owner)
+    far = norm_rows(towards)
     half = np.arcsin(np.clip(radius / np.maximum(far, 1e-300), 0.0, 1.0))  # half-width of the shadow
-    middle = np.angle(np.exp(1j * (np.arctan2(towards[:, 1], towards[:, 0]) - heading[owner])))
+    middle = np.angle(np.exp(1j * (np.arctan2(towards[:, 1], towards[:, 0]) - take_rows(heading, owner))))
     low, high = middle - half, middle + half
-    front = (far - radius < distance[owner]) & (np.abs(middle) < 0.5 * np.pi + half)
+    front = (far - radius < take_rows(distance, owner)) & (np.abs(middle) < 0.5 * np.pi + half)
     lo = np.zeros(n)
     hi = np.zeros(n)
     for _ in range(MERGE_ROUNDS):
@@ -93,16 +94,17 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
             break
         lo, hi = new_lo, new_hi
     blocked = (lo < 0) & (hi > 0) & (distance > 0)
+    if not blocked.any():
+        return direction
     left = hi < -lo - TIE_RAD  # turning left is clearly shorter
     turn = np.where(left, hi + DETOUR_PAD_RAD, lo - DETOUR_PAD_RAD)
     angle = heading + turn
-    around = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    return np.where(blocked[:, None], around, direction)
+    return where_rows(blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1), direction)
 
 
 def weighted_centroid(owner: np.ndarray, weight: np.ndarray, points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(centroid (N, 2), total weight (N,)) of each robot's ``points`` (E, 2) weighted by
     ``weight`` (E,); the centroid is 0 for a robot with no weight."""
     total = segment_sum(owner, weight, n)
-    moment = segment_sum(owner, weight[:, None] * points, n)
-    return moment / np.maximum(total, 1e-300)[:, None], total
+    moment = segment_sum(owner, scale_rows(weight, points), n)
+    return divide_rows(moment, np.maximum(total, 1e-300)), total

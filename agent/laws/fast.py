@@ -49,7 +49,7 @@ import numpy as np
 from agent.control import braking_travel, link_weights, log_scaled_gradient_and_weights, stopping_speed
 from agent.laws import Law, LawInputs
 from agent.laws.detour import detour, leave_obstacles, weighted_centroid
-from agent.views import LocalViews, segment_sum
+from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, scale_rows, segment_sum, where_rows
 
 #: Obstacles are walked round this much wider than the guard's clearance [m].
 DETOUR_BUFFER_M = 0.05
@@ -69,13 +69,13 @@ def model_minimiser(views: LocalViews, direction: np.ndarray, log_scale: np.ndar
     gradient of log phi_i at q_i (``agent.control.log_scaled_gradient_and_weights``, of_log)."""
     ahead = replace(views, position=views.position + lookahead * direction)
     log_scale_ahead, bracket_ahead, _ = log_scaled_gradient_and_weights(ahead, comm_range, k, of_log=True)
-    slope = np.einsum("ij,ij->i", bracket, direction)  # g0 / scale, < 0 along a descent direction
-    slope_ahead = np.einsum("ij,ij->i", bracket_ahead, direction)
+    slope = dot_rows(bracket, direction)  # g0 / scale, < 0 along a descent direction
+    slope_ahead = dot_rows(bracket_ahead, direction)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         # g1 / |g0|: the two slopes compared on one scale (their scales may underflow alone)
         ratio = np.exp(log_scale_ahead - log_scale) * slope_ahead / np.abs(slope)
         minimiser = np.where(ratio > -1.0, lookahead / (1.0 + ratio), np.inf)
-    moving = np.any(direction != 0, axis=1) & (slope < 0)
+    moving = ((direction[:, 0] != 0) | (direction[:, 1] != 0)) & (slope < 0)
     return np.where(moving, np.where(np.isnan(minimiser), np.inf, minimiser), 0.0)
 
 
@@ -140,8 +140,8 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     links = replace(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
-    norm = np.linalg.norm(bracket, axis=1)
-    descent = np.where(norm[:, None] > 0, -bracket / np.maximum(norm, 1e-300)[:, None], 0.0)
+    norm = norm_rows(bracket)
+    descent = where_rows(norm > 0, divide_rows(-bracket, np.maximum(norm, 1e-300)), 0.0)
     reach = float(braking_travel(np.array([inputs.max_speed]), inputs.max_accel, inputs.tick_s)[0])
     lookahead = inputs.max_speed * inputs.tick_s + reach
     minimiser = model_minimiser(links, descent, log_scale, bracket, inputs.comm_range, inputs.k, lookahead)
@@ -151,10 +151,10 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
         inflated = views.obstacle_radius + inputs.obstacle_clearance + DETOUR_BUFFER_M
         target = leave_obstacles(centroid, views.obstacle_owner, views.obstacle_center, inflated)
         heading = detour(views.position, target, views.obstacle_owner, views.obstacle_center, inflated)
-        turned = (weight > 0) & (np.einsum("ij,ij->i", heading, descent) < 1.0 - 1e-12)
-        direction = np.where((weight > 0)[:, None], heading, 0.0)
-        minimiser = np.where(turned, np.linalg.norm(target - views.position, axis=1), minimiser)
-    return direction * _speed(minimiser, inputs)[:, None]
+        turned = (weight > 0) & (dot_rows(heading, descent) < 1.0 - 1e-12)
+        direction = where_rows(weight > 0, heading, 0.0)
+        minimiser = np.where(turned, norm_rows(target - views.position), minimiser)
+    return scale_rows(_speed(minimiser, inputs), direction)
 
 
 LAW = Law(name="fast", velocity=velocity, gains={"k": 3.0, "gain": 1.0}, bench_gain=5.0, rank=1)
