@@ -119,7 +119,8 @@ Units: metres, seconds. No I/O, no clock.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -158,6 +159,12 @@ _TURN_SIN = np.array([np.sin(angle) for angle in TURNS])
 TURN_SPEED = 0.2 * (1 - 1e-9)
 _EMPTY_INDEX = np.zeros(0, dtype=np.intp)
 _SQRT2 = math.sqrt(2.0)
+# ``slack_links``: room a link must leave beyond every reachable reach disk to count as one
+# that cannot bind [m] (far above round-off, far below any margin) ...
+SLACK_M = 1e-6
+# ... and the number of links from which ``limit_velocity`` leaves such links out (an agent,
+# with a handful, plans with all of them: the same commands either way).
+SLACK_SPLIT_LINKS = 256
 
 
 def _norm(vectors: np.ndarray) -> np.ndarray:
@@ -447,12 +454,14 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
 
 
 def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.ndarray, sets: Constraints,
-                     motion: Motion) -> np.ndarray:
+                     motion: Motion, liveness_sets: Callable[[np.ndarray], Constraints] | None = None) -> np.ndarray:
     """The command each robot takes, (N, 2) [m/s], for the law's ``desired`` (capped)
     command and the commands ``velocity`` of the steps in progress: the target (desired,
     within the acceleration disk) searched from the brake, or, for robots it stops short, the
     best of the liveness candidates; the brake for robots that must hold or whose choice
-    fails the exact check (module docstring)."""
+    fails the exact check (module docstring). ``liveness_sets(robots)``: the constraints of
+    those robots for their candidates (default: theirs of ``sets``), when ``sets`` leaves out
+    constraints that bind no command within the acceleration disk."""
     h, a = motion.tick_s, motion.max_accel
     start = brake(velocity, a, h)
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h))
@@ -466,7 +475,9 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     if short.size:
         target_progress = dot_rows(take_rows(target, short), take_rows(direction, short))
         best[short] = _best_candidate(take_rows(position, short), take_rows(velocity, short), take_rows(start, short),
-                                      take_rows(desired, short), subset(sets, short), motion, take_rows(best, short),
+                                      take_rows(desired, short),
+                                      subset(sets, short) if liveness_sets is None else liveness_sets(short), motion,
+                                      take_rows(best, short),
                                       take_rows(best_progress, short), target_progress)
     ok = inside(position, best, sets, h, a) & ~sets.hold
     ok &= ~((dot_rows(best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
@@ -475,12 +486,91 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     return where_rows(ok, best, start)
 
 
+def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray:
+    """(E,) True for the links whose constraint no command the owner can take this tick can
+    reach: every command u within a h of its step in progress v has its reach disk
+    D(q + u h, beta(|u|)) inside the link's shared disk with SLACK_M to spare, by bounds
+    that need neither the disk nor the stale estimate (module docstring: |x - c| <= d/2 +
+    h (|v| + a h) with d <= |q^_j - q_i| + a h |v^_j| / 2, and rho_i >= (r - 2 margin +
+    beta_i - beta(V) - V a h) / 2). Such a constraint is inactive on every segment the
+    planner searches and holds for every command it checks. False when unsure: a link not
+    confirmed yet, no acceleration limit."""
+    owner = views.link_owner
+    v, h, m, a = settings.max_speed, settings.tick_s, settings.margin, settings.max_accel
+    if not (math.isfinite(a) and math.isfinite(v)) or owner.size == 0:
+        return np.zeros(owner.shape[0], dtype=bool)
+    own_speed = _norm(views.own_velocity())
+    fastest = own_speed + a * h
+    # per robot: how far its next point can get from q_i plus its largest reach, less beta_i / 2
+    spread = take_rows(h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h), owner)
+    bound = 0.5 * norm_rows(views.link_position - take_rows(views.position, owner)) + spread
+    age = views.ages()
+    stale = np.flatnonzero(age > 0)
+    if stale.size:
+        travel = take_rows(age, stale) * h
+        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
+        bound[stale] += moved + 0.5 * v * travel
+    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
+    return (bound <= 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M) & views.confirmed()
+
+
+def _link_rows(views: LocalViews, rows: np.ndarray) -> LocalViews:
+    """``views`` with only the links ``rows`` (sorted) of the link arrays."""
+    def pick(values: np.ndarray | None) -> np.ndarray | None:
+        return None if values is None else take_rows(values, rows)
+
+    return replace(views, link_owner=take_rows(views.link_owner, rows), link_position=take_rows(views.link_position, rows),
+                   link_age_ticks=pick(views.link_age_ticks), link_confirmed=pick(views.link_confirmed),
+                   link_velocity=pick(views.link_velocity))
+
+
+def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
+    """The views of the robots ``robots`` (sorted) alone, renumbered 0..k-1 in that order."""
+    renumber = np.full(views.robot_count, -1, dtype=np.intp)
+    renumber[robots] = np.arange(robots.shape[0])
+
+    def rows_of(owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        number = take_rows(renumber, owner)
+        rows = np.flatnonzero(number >= 0)
+        return rows, take_rows(number, rows)
+
+    def pick(values: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
+        return None if values is None else take_rows(values, rows)
+
+    link, link_owner = rows_of(views.link_owner)
+    obstacle, obstacle_owner = rows_of(views.obstacle_owner)
+    body, body_owner = rows_of(views.body_owner)
+    return LocalViews(
+        position=take_rows(views.position, robots), link_owner=link_owner,
+        link_position=take_rows(views.link_position, link), link_age_ticks=pick(views.link_age_ticks, link),
+        link_confirmed=pick(views.link_confirmed, link), obstacle_owner=obstacle_owner,
+        obstacle_center=take_rows(views.obstacle_center, obstacle), obstacle_radius=take_rows(views.obstacle_radius, obstacle),
+        body_owner=body_owner, body_position=take_rows(views.body_position, body),
+        body_age_ticks=pick(views.body_age_ticks, body), velocity=pick(views.velocity, robots),
+        link_velocity=pick(views.link_velocity, link), body_velocity=pick(views.body_velocity, body),
+    )
+
+
 def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "ControllerSettings") -> np.ndarray:
     """The guarded velocity command (N, 2) [m/s] for the law's ``velocity`` (N, 2) [m/s]:
     the robot moves from q_i to q_i + u_i h with its reach disk inside C_i, |u_i - v_i| <=
-    a h (module docstring). |result| is at most max_speed."""
+    a h (module docstring). |result| is at most max_speed.
+
+    With many links, the search and the final check leave out the links that cannot bind
+    (``slack_links``); the liveness candidates of the robots it stops short, which may try
+    points beyond the acceleration disk, get all of their constraints. The commands are the
+    same as with every constraint everywhere."""
     speed = _norm(velocity)
-    capped = velocity * np.where(speed > settings.max_speed, settings.max_speed / np.maximum(speed, 1e-300), 1.0)[:, None]
-    sets = constraints(views, settings)
+    capped = scale_rows(np.where(speed > settings.max_speed, settings.max_speed / np.maximum(speed, 1e-300), 1.0),
+                        velocity)
     motion = Motion(settings.tick_s, settings.max_speed, settings.max_accel)
-    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
+    if views.link_owner.shape[0] < SLACK_SPLIT_LINKS:
+        sets = constraints(views, settings)
+        return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
+    binding = np.flatnonzero(~slack_links(views, settings))
+    sets = constraints(_link_rows(views, binding), settings)
+
+    def all_constraints(robots: np.ndarray) -> Constraints:
+        return constraints(_robot_views(views, robots), settings)
+
+    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints)

@@ -386,3 +386,79 @@ def test_a_link_is_created_only_with_room_for_both_robots_to_brake():
                                   reach=0.5, neighbour_reach={"b": 0.5})
     assert kept_links == frozenset({"b"})
 
+
+
+# ---------------------------------------------------------------- links that cannot bind
+
+
+def _random_link_views(rng: np.random.Generator, robot_count: int, max_speed: float, accel: float,
+                       tick: float) -> LocalViews:
+    """A random swarm's views: links to the robots within 4 m, states up to 3 ticks old
+    (position and command consistent with that age), some links not yet confirmed, commands
+    of the steps in progress up to V, an obstacle or two."""
+    position = rng.uniform(0, 3.0 * math.sqrt(robot_count), size=(robot_count, 2))
+    velocity = rng.uniform(-1, 1, size=(robot_count, 2)) * max_speed / math.sqrt(2)
+    first, second = np.triu_indices(robot_count, k=1)
+    close = np.linalg.norm(position[first] - position[second], axis=1) < 3.9
+    owner = np.concatenate([first[close], second[close]])
+    other = np.concatenate([second[close], first[close]])
+    order = np.argsort(owner * robot_count + other, kind="stable")
+    owner, other = owner[order], other[order]
+    age = rng.integers(0, 4, owner.shape[0]) * (rng.random(owner.shape[0]) < 0.3)
+    known = position[other] - velocity[other] * (age * tick)[:, None] * rng.random(owner.shape[0])[:, None]
+    known_velocity = velocity[other] + rng.uniform(-1, 1, (owner.shape[0], 2)) * (accel * tick * age)[:, None] / 2
+    centers = rng.uniform(0, 3.0 * math.sqrt(robot_count), size=(2, 2))
+    sighted = np.nonzero(np.linalg.norm(position[:, None] - centers[None], axis=2) > 1.0)
+    return LocalViews(position=position, link_owner=owner.astype(np.intp), link_position=known,
+                      link_age_ticks=age.astype(np.int64), link_confirmed=rng.random(owner.shape[0]) < 0.95,
+                      obstacle_owner=sighted[0].astype(np.intp), obstacle_center=centers[sighted[1]],
+                      obstacle_radius=np.full(sighted[0].shape[0], 0.3), velocity=velocity,
+                      link_velocity=known_velocity)
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robot_count=st.integers(2, 80), accel=st.floats(0.3, 5.0))
+def test_links_that_cannot_bind_hold_for_every_command_within_the_acceleration_disk(seed, robot_count, accel):
+    """guard.slack_links: for a link it calls slack, the reach disk of every command within
+    a h of the step in progress (and so of every command the planner searches or checks) lies
+    inside the link's constraint (link_disks), by far more than the planner's tolerance."""
+    rng = np.random.default_rng(seed)
+    s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel)
+    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
+    slack = guard.slack_links(views, s)
+    links = guard.link_disks(views, s.comm_range, s.margin, s.max_speed, s.tick_s, accel)
+    rows = np.nonzero(slack)[0]
+    if rows.size == 0:
+        return
+    assert np.all(links.reach[rows] == 1.0) and not np.any(links.hold[rows] | links.ray[rows])
+    owner = views.link_owner[rows]
+    angle = rng.uniform(0, 2 * np.pi, (16, rows.size))
+    for scale in (1.0, rng.random((16, rows.size))):
+        change = accel * s.tick_s * np.asarray(scale)[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=2)
+        command = views.velocity[owner][None] + change  # (16, rows, 2): the rim (and inside) of the disk
+        point = views.position[owner][None] + s.tick_s * command
+        value = np.linalg.norm(point - links.center[rows][None], axis=2) \
+            + braking_travel(np.linalg.norm(command, axis=2), accel, s.tick_s)
+        assert np.all(value <= links.radius[rows][None] - 1e-7)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robot_count=st.integers(2, 60), accel=st.floats(0.3, 5.0),
+       body_radius=st.sampled_from([0.0, 0.25]))
+def test_planning_without_the_links_that_cannot_bind_gives_the_same_commands(seed, robot_count, accel, body_radius):
+    """guard.limit_velocity leaves out the links that cannot bind when there are many: bit for
+    bit the commands of planning with every constraint."""
+    rng = np.random.default_rng(seed)
+    s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel,
+                           robot_radius=body_radius)
+    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
+    if body_radius:
+        views = LocalViews(**{**views.__dict__, "body_owner": views.link_owner, "body_position": views.link_position,
+                              "body_age_ticks": views.link_age_ticks, "body_velocity": views.link_velocity})
+    desired = rng.uniform(-1.5, 1.5, size=(robot_count, 2))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(guard, "SLACK_SPLIT_LINKS", 10**9)
+        every = guard.limit_velocity(views, desired, s)
+        patch.setattr(guard, "SLACK_SPLIT_LINKS", 0)
+        split = guard.limit_velocity(views, desired, s)
+    assert every.tobytes() == split.tobytes()
