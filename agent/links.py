@@ -54,7 +54,11 @@ def pairs_within(positions: np.ndarray, radius: float) -> np.ndarray:
 
     # query_pairs includes distance == radius; the hysteresis rule is strict.
     pairs = cKDTree(positions).query_pairs(np.nextafter(radius, 0.0), output_type="ndarray")
-    return np.sort(pairs, axis=1).astype(np.intp) if pairs.size else np.zeros((0, 2), dtype=np.intp)
+    if not pairs.size:
+        return np.zeros((0, 2), dtype=np.intp)
+    if not np.all(pairs[:, 0] < pairs[:, 1]):  # scipy documents i < j: sort only if not
+        pairs = np.sort(pairs, axis=1)
+    return pairs.astype(np.intp, copy=False)
 
 
 def initial_pairs(positions: np.ndarray, comm_range: float) -> np.ndarray:
@@ -139,11 +143,10 @@ TABLE_REBUILD = 0.45
 def pair_table(positions: np.ndarray, comm_range: float) -> PairTable:
     """A fresh ``PairTable`` at ``positions`` (N, 2) [m] for links of range ``comm_range`` [m]."""
     skin = TABLE_SKIN_FRACTION * comm_range
-    pairs = pairs_within(positions, comm_range + skin)
-    keys = _pair_keys(pairs, positions.shape[0])
-    order = np.argsort(keys)
-    return PairTable(pairs=take_rows(pairs, order), keys=take_rows(keys, order), anchor=positions.copy(),
-                     radius=comm_range + skin, skin=skin)
+    robot_count = positions.shape[0]
+    keys = np.sort(_pair_keys(pairs_within(positions, comm_range + skin), robot_count))
+    pairs = np.stack([keys // robot_count, keys % robot_count], axis=1).astype(np.intp)
+    return PairTable(pairs=pairs, keys=keys, anchor=positions.copy(), radius=comm_range + skin, skin=skin)
 
 
 def _table_serves(table: PairTable | None, positions: np.ndarray, comm_range: float) -> bool:
@@ -164,27 +167,35 @@ def update_links(
     (strict in the distances computed here; ``pairs_within`` decides d < r - omega up to the
     KD-tree's own round-off)."""
     robot_count = positions.shape[0]
-    kept_mask = _pair_distance(positions, pairs) < comm_range
     if not _table_serves(table, positions, comm_range):
         table = pair_table(positions, comm_range)
+    table_distance = _pair_distance(positions, table.pairs)
     if table.links is pairs:
         rows = table.link_rows
+        kept_mask = take_rows(table_distance, rows) < comm_range  # the same distances as _pair_distance's
     else:
+        kept_mask = _pair_distance(positions, pairs) < comm_range
         link_keys = _pair_keys(pairs, robot_count)
         slot = np.minimum(np.searchsorted(table.keys, link_keys), max(table.keys.size - 1, 0))
         found = table.keys[slot] == link_keys if table.keys.size else np.zeros(link_keys.shape[0], dtype=bool)
         if np.any(kept_mask & ~found):  # a link in range the table lacks: not built for these links
             table = pair_table(positions, comm_range)
+            table_distance = _pair_distance(positions, table.pairs)
             slot = np.minimum(np.searchsorted(table.keys, link_keys), max(table.keys.size - 1, 0))
         rows = slot  # rows of the kept links are exact; the others are dropped below
-    kept_rows = rows[kept_mask]
+    all_kept = bool(kept_mask.all())
+    kept_rows = rows if all_kept else rows[kept_mask]
     linked = np.zeros(table.keys.shape[0], dtype=bool)
     linked[kept_rows] = True
-    gap = _pair_distance(positions, table.pairs)
-    if reach is not None and np.any(reach > 0):
-        gap = gap + take_rows(reach, table.pairs[:, 0]) + take_rows(reach, table.pairs[:, 1])
-    new_rows = np.flatnonzero((gap < comm_range - hysteresis) & ~linked)
-    broken = pairs[~kept_mask]
+    # candidates as update_pairs's: d < r - omega, then (with reach) d + beta_i + beta_j < r - omega
+    limit = comm_range - hysteresis
+    near = np.flatnonzero(table_distance < limit)
+    new_rows = near[~take_rows(linked, near)]
+    if reach is not None and new_rows.size and np.any(reach > 0):
+        new_pairs = take_rows(table.pairs, new_rows)
+        gap = take_rows(table_distance, new_rows) + take_rows(reach, new_pairs[:, 0]) + take_rows(reach, new_pairs[:, 1])
+        new_rows = new_rows[gap < limit]
+    broken = pairs[:0] if all_kept else take_rows(pairs, np.flatnonzero(~kept_mask))
     if new_rows.size == 0 and broken.shape[0] == 0:
         return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
     link_rows = np.sort(np.concatenate([kept_rows, new_rows])) if new_rows.size else kept_rows

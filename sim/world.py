@@ -220,8 +220,8 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
     when the state's edge arrays do not match that (then ``_rekey_edges`` rebuilds them)."""
     robot_count = state.position.shape[0]
     edge_count = state.edge_owner.shape[0]
-    if edge_count != 2 * state.links.shape[0] or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] \
-            + 2 * added.shape[0]:
+    if edge_count != 2 * state.links.shape[0] \
+            or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] + 2 * added.shape[0]:
         return None
     old_keys = state.edge_owner.astype(np.int64) * robot_count + state.edge_other
     removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
@@ -229,20 +229,23 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
     slot = np.searchsorted(old_keys, removed_keys)
     if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
         return None
-    kept = np.delete(np.arange(edge_count), slot)
-    kept_keys = take_rows(old_keys, kept)
+    kept = np.delete(np.arange(edge_count), slot) if slot.size else np.arange(edge_count)
+    kept_keys = take_rows(old_keys, kept) if slot.size else old_keys
     added_keys = np.sort(np.concatenate([added[:, 0].astype(np.int64) * robot_count + added[:, 1],
                                          added[:, 1].astype(np.int64) * robot_count + added[:, 0]]))
     at = np.searchsorted(kept_keys, added_keys)
     if kept.size and np.any(take_rows(kept_keys, np.minimum(at, kept.size - 1)) == added_keys):
         return None  # an added link that is there already
-    # rows of the new arrays: kept rows of the old ones, then the added ones (after the old rows)
-    source = np.insert(kept, at, edge_count + np.arange(added_keys.shape[0]))
+    # rows of the new arrays: the kept rows of the old ones, the added ones at ``fresh``
+    source = np.insert(kept, at, 0)
+    fresh = at + np.arange(added_keys.shape[0])
     added_owner = (added_keys // robot_count).astype(np.intp)
     added_other = (added_keys % robot_count).astype(np.intp)
 
-    def merged(old: np.ndarray, new: np.ndarray) -> np.ndarray:
-        return take_rows(np.concatenate([old, new.astype(old.dtype, copy=False)]), source)
+    def merged(old: np.ndarray, new: np.ndarray | float) -> np.ndarray:
+        rows = take_rows(old, source) if old.shape[0] else np.empty((source.shape[0],) + old.shape[1:], old.dtype)
+        rows[fresh] = new
+        return rows
 
     return replace(
         state,
@@ -251,8 +254,8 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
         edge_other=merged(state.edge_other, added_other),
         edge_known_position=merged(state.edge_known_position, take_rows(state.position, added_other)),
         edge_known_velocity=merged(state.edge_known_velocity, take_rows(state.velocity, added_other)),
-        edge_age_ticks=merged(state.edge_age_ticks, np.zeros(added_keys.shape[0], dtype=np.int64)),
-        edge_confirmed=merged(state.edge_confirmed, np.zeros(added_keys.shape[0], dtype=bool)),
+        edge_age_ticks=merged(state.edge_age_ticks, 0),
+        edge_confirmed=merged(state.edge_confirmed, False),
     )
 
 
@@ -362,7 +365,9 @@ def perceived_obstacles(
     if not np.isfinite(sensing_range):
         n, m = position.shape[0], radii.shape[0]
         return np.repeat(np.arange(n, dtype=np.intp), m), np.tile(np.arange(m, dtype=np.intp), n)
-    distance = np.linalg.norm(position[:, None, :] - centers[None, :, :], axis=2) - radii[None, :]
+    across = position[:, 0, None] - centers[None, :, 0]
+    along = position[:, 1, None] - centers[None, :, 1]
+    distance = np.sqrt(across * across + along * along) - radii[None, :]  # (N, M), as np.linalg.norm
     owner, obstacle = np.nonzero(distance < sensing_range)
     return owner, obstacle
 
@@ -456,9 +461,9 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     state = deliver_states(with_velocities(state), config.packet_loss, rng)
     velocity = decide(local_views(state, config), config.settings)
     wheel_commands = None
+    speed = norm_rows(velocity)
     if config.drive is None:
         position = state.position + velocity * dt
-        speed = np.linalg.norm(velocity, axis=1)
         heading = np.where(speed > 1e-9, np.arctan2(velocity[:, 1], velocity[:, 0]), state.heading)
         moved = replace(state, position=position, heading=heading)
     else:
@@ -470,8 +475,7 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
         moved = replace(state, position=position, heading=heading, wheel_speeds=wheels, command=command)
     moved = replace(moved, velocity=velocity)
     settings = config.settings
-    reach = braking_travel(np.linalg.norm(velocity, axis=1), settings.max_accel, settings.tick_s) \
-        if settings.guard else None
+    reach = braking_travel(speed, settings.max_accel, settings.tick_s) if settings.guard else None
     update = update_links(state.links, position, settings.comm_range, settings.hysteresis, reach, state.pair_table)
     links, broken = update.links, update.broken
     moved = replace(moved, tick=state.tick + 1, time_s=(state.tick + 1) * dt, pair_table=update.table)
