@@ -4,9 +4,8 @@
 #
 #   compose-node.sh router          the Zenoh router the agents and the monitor connect to
 #   compose-node.sh monitor         picks the swarm's t0, records, writes results, exits with
-#                                   the monitor's status: 0 once the swarm has met with no
-#                                   broken link, 1 when the scenario's duration passed without
-#                                   that, 3 when the run failed (a robot died)
+#                                   the monitor's status (0 met with no broken link, 1 not
+#                                   within the scenario's duration, 3 the run failed)
 #   compose-node.sh agent ID        robot ID of the scenario
 #
 # Usage: compose-node.sh router | monitor | agent ID
@@ -37,10 +36,7 @@
 #                    /keys/roster.toml` releases an e-stop. One volume for every container of one
 #                    host's demo stack; a real fleet gives each robot only its own key.
 #   TETHER_INSECURE  1: no keys, nothing signed or verified (an experiment; loud in the logs)
-#   TETHER_DATAGRAM_PORT  agents send their states to each other as UDP datagrams on this port
-#                    (default 7450; each robot's peers are the other robots' service names),
-#                    so a lost state stays lost (docs/design.md, Wire format); "off": states
-#                    ride Zenoh through the router
+#   TETHER_DATAGRAM_PORT  UDP port of the agents' datagram states (default 7450; off: Zenoh)
 set -euo pipefail
 
 die() { echo "compose-node: error: $*" >&2; exit 2; }
