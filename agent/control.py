@@ -29,7 +29,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.views import LocalViews, dot_rows, norm_rows, scale_rows, segment_sum, take_rows
+from agent.views import (LocalViews, norm_rows, scale_rows, segment_sum, segment_sum_scaled, squared_norm_rows,
+                         take_rows)
 
 # Constraint values are clamped to this before taking logs: a robot on or beyond a
 # constraint boundary (possible only without the guard, in sampled time) sees a huge but
@@ -67,15 +68,17 @@ def potential_terms(views: LocalViews, comm_range: float, k: float) -> Potential
     """gamma, beta, alpha, log G and log D of eqs. (5)-(11) for every robot of ``views``."""
     n = views.robot_count
     link_offset = take_rows(views.position, views.link_owner) - views.link_position
-    obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
-    link_distance_sq = dot_rows(link_offset, link_offset)
-    obstacle_distance_sq = dot_rows(obstacle_offset, obstacle_offset)
+    link_distance_sq = squared_norm_rows(link_offset)
     gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n)
     beta = np.maximum(0.5 * (comm_range**2 - link_distance_sq), SMALLEST_CONSTRAINT)
-    alpha = np.maximum(0.5 * (obstacle_distance_sq - views.obstacle_radius**2), SMALLEST_CONSTRAINT)
-    log_g = segment_sum(views.link_owner, np.log(beta), n) + segment_sum(
-        views.obstacle_owner, np.log(alpha), n
-    )
+    log_g = segment_sum(views.link_owner, np.log(beta), n)
+    if views.obstacle_owner.size:
+        obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
+        obstacle_distance_sq = squared_norm_rows(obstacle_offset)
+        alpha = np.maximum(0.5 * (obstacle_distance_sq - views.obstacle_radius**2), SMALLEST_CONSTRAINT)
+        log_g = log_g + segment_sum(views.obstacle_owner, np.log(alpha), n)
+    else:  # no obstacle term (adding its zero sum would change nothing: a sum from +0 is never -0)
+        obstacle_offset, alpha = np.zeros((0, 2)), np.zeros(0)
     with np.errstate(divide="ignore"):
         log_gamma = np.log(gamma)  # -inf at agreement: handled by logaddexp
     log_d = np.logaddexp(k * log_gamma, log_g)
@@ -144,7 +147,7 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     n = views.robot_count
     pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
-    pull = segment_sum(views.link_owner, scale_rows(pi_over_g, terms.link_offset), n)
+    pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n)
     if views.obstacle_owner.size:
         pull = pull - segment_sum(views.obstacle_owner, scale_rows(delta_over_g, terms.obstacle_offset), n)
     if of_log:

@@ -137,6 +137,14 @@ def dot_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     return result
 
 
+def squared_norm_rows(vectors: np.ndarray) -> np.ndarray:
+    """``dot_rows(vectors, vectors)``: squared row lengths of an (E, 2) array (a sum of two
+    squares is never -0, so einsum's zero start changes nothing here)."""
+    result = vectors[:, 0] * vectors[:, 0]
+    result += vectors[:, 1] * vectors[:, 1]
+    return result
+
+
 def norm_rows(vectors: np.ndarray) -> np.ndarray:
     """``np.linalg.norm(vectors, axis=1)`` for an (E, 2) array: row lengths."""
     return np.sqrt(vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1])
@@ -149,6 +157,15 @@ def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int) -> np.n
     result = np.empty((robot_count, values.shape[1]))
     for c in range(values.shape[1]):
         result[:, c] = np.bincount(owner, weights=values[:, c], minlength=robot_count)
+    return result
+
+
+def segment_sum_scaled(owner: np.ndarray, factor: np.ndarray, vectors: np.ndarray, robot_count: int) -> np.ndarray:
+    """``segment_sum(owner, factor[:, None] * vectors, robot_count)`` for (E, 2) ``vectors``
+    and (E,) ``factor``, without the (E, 2) product: (N, 2) per-robot totals."""
+    result = np.empty((robot_count, 2))
+    result[:, 0] = np.bincount(owner, weights=factor * vectors[:, 0], minlength=robot_count)
+    result[:, 1] = np.bincount(owner, weights=factor * vectors[:, 1], minlength=robot_count)
     return result
 
 

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from agent.views import divide_rows, dot_rows, norm_rows, scale_rows, segment_sum, take_rows, where_rows
+from agent.views import divide_rows, dot_rows, norm_rows, segment_sum, segment_sum_scaled, take_rows, where_rows
 
 #: The common direction a target inside an obstacle leaves it by (unit; any fixed direction
 #: off the scene axes would do).
@@ -106,5 +106,5 @@ def weighted_centroid(owner: np.ndarray, weight: np.ndarray, points: np.ndarray,
     """(centroid (N, 2), total weight (N,)) of each robot's ``points`` (E, 2) weighted by
     ``weight`` (E,); the centroid is 0 for a robot with no weight."""
     total = segment_sum(owner, weight, n)
-    moment = segment_sum(owner, scale_rows(weight, points), n)
+    moment = segment_sum_scaled(owner, weight, points, n)
     return divide_rows(moment, np.maximum(total, 1e-300)), total
