@@ -133,6 +133,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     project,
     rotate,
     segment_fraction,
+    stack,
     subset,
     tile,
     unit,
@@ -401,9 +402,12 @@ def _search(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, wante
 
 def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, desired: np.ndarray,
                     sets: Constraints, motion: Motion, best: np.ndarray, best_progress: np.ndarray,
-                    target_progress: np.ndarray) -> np.ndarray:
+                    target_progress: np.ndarray, plain_feasible: np.ndarray, plain_moved: np.ndarray) -> np.ndarray:
     """Liveness candidates (module docstring) for robots whose plain search stopped short,
-    all searched in one batch; returns the best command of each."""
+    all searched in one batch; returns the best command of each. ``plain_feasible`` (N,),
+    ``plain_moved`` (N, 2) [m/s]: the plain search's result (before the brake replaced an
+    infeasible one), which is what a robot that is not blocked gets for every turn (its turns
+    are its desired command), so only the blocked robots' turns are searched."""
     n = position.shape[0]
     h = motion.tick_s
     length = _norm(desired)
@@ -417,18 +421,26 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     # Turned clockwise first (a tie goes to the right: two bodies head-on pass each other),
     # all turns at once: ``rotate`` of each angle for the blocked robots, the desired command
     # for the others.
-    copies = 1 + len(TURNS)
-    targets = np.empty((copies, n, 2))
-    targets[0] = projected
-    x, y = desired[:, 0], desired[:, 1]
-    targets[1:, :, 0] = np.where(blocked, _TURN_COS[:, None] * x - _TURN_SIN[:, None] * y, x)
-    targets[1:, :, 1] = np.where(blocked, _TURN_SIN[:, None] * x + _TURN_COS[:, None] * y, y)
-    feasible, moved = _search(np.tile(position, (copies, 1)), np.tile(velocity, (copies, 1)),
-                              np.tile(start, (copies, 1)),
-                              _cap_length(targets.reshape(-1, 2), np.tile(length, copies)),  # never faster than the law
-                              tile(sets, n, copies), motion)
-    feasible = feasible.reshape(copies, n)
-    moved = moved.reshape(copies, n, 2)
+    turns = len(TURNS)
+    copies = 1 + turns
+    turning = np.flatnonzero(blocked)
+    x, y = take_rows(desired[:, 0], turning), take_rows(desired[:, 1], turning)
+    turned = np.empty((turns, turning.size, 2))
+    turned[:, :, 0] = _TURN_COS[:, None] * x - _TURN_SIN[:, None] * y
+    turned[:, :, 1] = _TURN_SIN[:, None] * x + _TURN_COS[:, None] * y
+
+    def with_turns(values: np.ndarray) -> np.ndarray:  # the n robots, then the blocked ones once per turn
+        return np.concatenate([values, np.tile(take_rows(values, turning), (turns,) + (1,) * (values.ndim - 1))])
+
+    found, reached = _search(with_turns(position), with_turns(velocity), with_turns(start),
+                             _cap_length(np.concatenate([projected, turned.reshape(-1, 2)]), with_turns(length)),
+                             stack(sets, n, tile(subset(sets, turning), turning.size, turns)), motion)
+    feasible = np.empty((copies, n), dtype=bool)
+    moved = np.empty((copies, n, 2))
+    feasible[0], moved[0] = found[:n], reached[:n]
+    feasible[1:], moved[1:] = plain_feasible, plain_moved
+    feasible[1:, turning] = found[n:].reshape(turns, turning.size)
+    moved[1:, turning] = reached[n:].reshape(turns, turning.size, 2)
     along = moved[:, :, 0] * direction[:, 0]
     along += moved[:, :, 1] * direction[:, 1]
     along += 0.0  # as np.einsum("kij,ij->ki", moved, direction)
@@ -466,11 +478,11 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     start = brake(velocity, a, h)
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h))
     feasible, s = segment_fraction(position, start, target, sets, h, a)
-    best = start + scale_rows(s, target - start)
+    plain = start + scale_rows(s, target - start)
     _, direction = unit(desired)
-    progress = dot_rows(best, direction)
+    progress = dot_rows(plain, direction)
     best_progress = np.where(feasible, progress, dot_rows(start, direction))
-    best = where_rows(feasible, best, start)
+    best = where_rows(feasible, plain, start)
     short = np.flatnonzero((~feasible | (s < 1.0)) & ~sets.hold & ((desired[:, 0] != 0) | (desired[:, 1] != 0)))
     if short.size:
         target_progress = dot_rows(take_rows(target, short), take_rows(direction, short))
@@ -478,7 +490,8 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
                                       take_rows(desired, short),
                                       subset(sets, short) if liveness_sets is None else liveness_sets(short), motion,
                                       take_rows(best, short),
-                                      take_rows(best_progress, short), target_progress)
+                                      take_rows(best_progress, short), target_progress, take_rows(feasible, short),
+                                      take_rows(plain, short))
     ok = inside(position, best, sets, h, a) & ~sets.hold
     ok &= ~((dot_rows(best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
     if math.isfinite(a):

@@ -338,3 +338,23 @@ def tile(sets: Constraints, n: int, copies: int) -> Constraints:
         plane_normal=rows(sets.plane_normal), plane_offset=rows(sets.plane_offset),
         plane_reach=rows(sets.plane_reach_or_zero()), hold=rows(sets.hold), blocking_owner=owners(sets.blocking_owner),
     )
+
+
+def stack(first: Constraints, first_count: int, second: Constraints) -> Constraints:
+    """The constraints of ``first``'s ``first_count`` robots followed by those of ``second``'s,
+    numbered from ``first_count`` on."""
+    def owners(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.concatenate([a, b + first_count])
+
+    return Constraints(
+        disk_owner=owners(first.disk_owner, second.disk_owner),
+        disk_center=np.concatenate([first.disk_center, second.disk_center]),
+        disk_radius=np.concatenate([first.disk_radius, second.disk_radius]),
+        disk_reach=np.concatenate([first.disk_reach_or_zero(), second.disk_reach_or_zero()]),
+        plane_owner=owners(first.plane_owner, second.plane_owner),
+        plane_normal=np.concatenate([first.plane_normal, second.plane_normal]),
+        plane_offset=np.concatenate([first.plane_offset, second.plane_offset]),
+        plane_reach=np.concatenate([first.plane_reach_or_zero(), second.plane_reach_or_zero()]),
+        hold=np.concatenate([first.hold, second.hold]),
+        blocking_owner=owners(first.blocking_owner, second.blocking_owner),
+    )
