@@ -131,6 +131,18 @@ def test_a_peer_name_that_does_not_resolve_is_counted_and_sending_goes_on() -> N
         target.close()
 
 
+@pytest.mark.parametrize("listen", ["127.0.0.1:0", "0.0.0.0:0"])
+def test_close_wakes_the_receive_thread_at_once(listen: str) -> None:
+    link = DatagramLink(DatagramConfig(listen=listen), lambda data: None)
+    link.open()
+    time.sleep(0.05)
+    started = time.monotonic()
+    link.close()
+    assert time.monotonic() - started < 0.5
+    assert not [t for t in threading.enumerate() if t.name.startswith("tether-datagrams") and t.is_alive()]
+    assert link.counters().get("received", 0) == 0  # the wake-up is not a datagram received
+
+
 def test_a_taken_listen_address_fails_to_open() -> None:
     link, _, _ = open_link()
     try:

@@ -44,8 +44,9 @@ MAX_DATAGRAM_BYTES = 65535
 """Largest UDP payload there is (IPv4 allows 65 507): the receiver reads every datagram whole.
 A state's frame is a few hundred bytes; the decoder refuses payloads over
 ``agent.messages.MAX_PAYLOAD_BYTES`` from their length."""
-RECEIVE_POLL_S = 0.2
-"""How often the receive thread looks up from its socket to see whether it should stop [s]."""
+WAKE_FRAME = b""
+"""What :meth:`DatagramLink.close` sends its own socket to wake the receive thread (blocked
+in ``recv`` with no timeout: one system call per datagram, not a poll and a read)."""
 RESOLVE_RETRY_S = 1.0
 """Period of the retries of peer names that did not resolve [s]."""
 SOCKET_BUFFER_BYTES = 1 << 20
@@ -180,7 +181,6 @@ class DatagramLink:
             for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
                 sock.setsockopt(socket.SOL_SOCKET, option, SOCKET_BUFFER_BYTES)
             sock.bind((host, port))
-            sock.settimeout(RECEIVE_POLL_S)
         except BaseException:
             sock.close()
             raise
@@ -242,12 +242,12 @@ class DatagramLink:
         while not self._stopped.is_set():
             try:
                 length = sock.recv_into(buffer)
-            except socket.timeout:
-                continue
             except OSError as error:
                 if self._stopped.is_set() or error.errno in (errno.EBADF, errno.ENOTSOCK):
                     return
                 continue  # e.g. ECONNREFUSED reported for an earlier send: keep receiving
+            if self._stopped.is_set():
+                return
             with self._lock:
                 self._counters["received"] += 1
             self._on_datagram(bytes(view[:length]))
@@ -266,11 +266,20 @@ class DatagramLink:
                 self._unresolved = still
 
     def close(self) -> None:
-        """Stop the threads (waits up to a poll period) and close the socket. Safe to call twice."""
+        """Stop the threads (the receive thread is woken by an empty datagram to its own
+        socket) and close the socket. Safe to call twice."""
         self._stopped.set()
+        sock = self._socket
+        if sock is not None and self._threads:
+            host, port = sock.getsockname()[:2]
+            wake_host = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+            try:
+                sock.sendto(WAKE_FRAME, (wake_host, port))
+            except OSError:
+                pass
         for thread in self._threads:
-            thread.join(timeout=2 * RECEIVE_POLL_S + 1.0)
+            thread.join(timeout=2.0)
         self._threads.clear()
-        if self._socket is not None:
-            self._socket.close()
+        if sock is not None:
+            sock.close()
             self._socket = None
