@@ -198,7 +198,8 @@ def update_links(
     broken = pairs[:0] if all_kept else take_rows(pairs, np.flatnonzero(~kept_mask))
     if new_rows.size == 0 and broken.shape[0] == 0:
         return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
-    link_rows = np.sort(np.concatenate([kept_rows, new_rows])) if new_rows.size else kept_rows
+    # both sorted and disjoint: insert the new rows (np.sort of the two, without sorting)
+    link_rows = np.insert(kept_rows, np.searchsorted(kept_rows, new_rows), new_rows) if new_rows.size else kept_rows
     links = take_rows(table.pairs, link_rows)
     return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replace(table, links=links, link_rows=link_rows))
 

@@ -218,6 +218,14 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
     ``added`` (a, 2) (sorted): the kept directed edges keep their rows in order, the new
     ones are inserted at their keys, without sorting or looking up every edge again. None
     when the state's edge arrays do not match that (then ``_rekey_edges`` rebuilds them)."""
+    fields = _merged_edge_fields(state, links, removed, added, state.position, state.velocity)
+    return None if fields is None else replace(state, **fields)
+
+
+def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarray, added: np.ndarray,
+                        position: np.ndarray, velocity: np.ndarray) -> dict | None:
+    """The edge fields of ``_merged_edges``, a new link starting from ``position`` (N, 2) [m]
+    and ``velocity`` (N, 2) [m/s] (the state's after its step); None as there."""
     robot_count = state.position.shape[0]
     edge_count = state.edge_owner.shape[0]
     if edge_count != 2 * state.links.shape[0] \
@@ -237,8 +245,13 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
     if kept.size and np.any(take_rows(kept_keys, np.minimum(at, kept.size - 1)) == added_keys):
         return None  # an added link that is there already
     # rows of the new arrays: the kept rows of the old ones, the added ones at ``fresh``
-    source = np.insert(kept, at, 0)
     fresh = at + np.arange(added_keys.shape[0])
+    step = np.ones(kept.shape[0] + fresh.shape[0], dtype=np.intp)
+    step[fresh] = 0
+    source = np.cumsum(step) - 1  # the kept row before each row (-1 at the start)
+    source[fresh] = 0
+    if slot.size:
+        source = take_rows(kept, source) if kept.size else source
     added_owner = (added_keys // robot_count).astype(np.intp)
     added_other = (added_keys % robot_count).astype(np.intp)
 
@@ -247,13 +260,12 @@ def _merged_edges(state: WorldState, links: np.ndarray, removed: np.ndarray, add
         rows[fresh] = new
         return rows
 
-    return replace(
-        state,
+    return dict(
         links=links,
         edge_owner=merged(state.edge_owner, added_owner),
         edge_other=merged(state.edge_other, added_other),
-        edge_known_position=merged(state.edge_known_position, take_rows(state.position, added_other)),
-        edge_known_velocity=merged(state.edge_known_velocity, take_rows(state.velocity, added_other)),
+        edge_known_position=merged(state.edge_known_position, take_rows(position, added_other)),
+        edge_known_velocity=merged(state.edge_known_velocity, take_rows(velocity, added_other)),
         edge_age_ticks=merged(state.edge_age_ticks, 0),
         edge_confirmed=merged(state.edge_confirmed, False),
     )
@@ -465,22 +477,25 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     if config.drive is None:
         position = state.position + velocity * dt
         heading = np.where(speed > 1e-9, np.arctan2(velocity[:, 1], velocity[:, 0]), state.heading)
-        moved = replace(state, position=position, heading=heading)
+        changes = dict(position=position, heading=heading)
     else:
         n = state.position.shape[0]
         wheels = state.wheel_speeds if state.wheel_speeds.shape[0] == n else np.zeros((n, 2))
         command = state.command if state.command.shape[0] == n else np.zeros((n, 2))
         position, heading, wheels, command, wheel_commands = drive_differential(
             state.position, state.heading, wheels, command, velocity, config.drive, dt)
-        moved = replace(state, position=position, heading=heading, wheel_speeds=wheels, command=command)
-    moved = replace(moved, velocity=velocity)
+        changes = dict(position=position, heading=heading, wheel_speeds=wheels, command=command)
     settings = config.settings
     reach = braking_travel(speed, settings.max_accel, settings.tick_s) if settings.guard else None
     update = update_links(state.links, position, settings.comm_range, settings.hysteresis, reach, state.pair_table)
     links, broken = update.links, update.broken
-    moved = replace(moved, tick=state.tick + 1, time_s=(state.tick + 1) * dt, pair_table=update.table)
-    if links is not state.links:
-        moved = _rekey_edges(moved, links, removed=broken, added=update.added)
+    changes.update(velocity=velocity, tick=state.tick + 1, time_s=(state.tick + 1) * dt, pair_table=update.table)
+    edges = None if links is state.links else _merged_edge_fields(state, links, broken, update.added, position, velocity)
+    if edges is not None:
+        changes.update(edges)
+    moved = replace(state, **changes)  # one new state: a dataclass replace costs ~20 us
+    if links is not state.links and edges is None:
+        moved = _rekey_edges(moved, links)
     if config.settings.robot_radius > 0:
         moved = _rekey_bodies(moved, config.settings.comm_range)
     return moved, StepInfo(velocity=velocity, links_before=state.links, broken=broken, wheel_speeds=wheel_commands)
