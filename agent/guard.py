@@ -188,7 +188,7 @@ def stale_estimate(known: np.ndarray, velocity: np.ndarray | None, age: np.ndarr
     capsule = 0.5 * travel * (_norm(velocity) if speed is None else speed) \
         + 0.5 * max_accel * tick_s * tick_s * age * (age + 1.0)
     better = capsule < drift
-    moved = np.flatnonzero(better)
+    moved = better.nonzero()[0]
     centre = known.copy()
     if moved.size:  # only stale states move their centre
         centre[moved] = take_rows(known, moved) + scale_rows(0.5 * take_rows(travel, moved), take_rows(velocity, moved))
@@ -249,7 +249,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     # Outside the shrunk set: the ray set toward q^_j (module docstring) instead of braking.
     ray_length = distance - _SQRT2 * drift
     ray = outside & (ray_length > 0)
-    rays = np.flatnonzero(ray)
+    rays = ray.nonzero()[0]
     if rays.size:
         half_length = 0.5 * take_rows(ray_length, rays)
         center[rays] = take_rows(own, rays) + scale_rows(half_length, take_rows(toward, rays))
@@ -263,14 +263,14 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
         worst_reach = float(braking_travel(np.array([max_speed]), max_accel, tick_s)[0])
         lone_radius = comm_range - margin - drift - max_speed * tick_s - worst_reach
         lone = ~confirmed & (lone_radius > 0) & (distance + reach_own <= lone_radius)
-        lones = np.flatnonzero(lone)
+        lones = lone.nonzero()[0]
         if lones.size:
             center[lones] = take_rows(other, lones)
             radius[lones] = take_rows(lone_radius, lones)
             reach[lones] = 1.0
             hold[lones] = False
             ray = ray & ~lone  # a one-sided disk replaces the ray set
-            rays = np.flatnonzero(ray)
+            rays = ray.nonzero()[0]
     ray_speed = np.maximum(own_speed, 0.5 * max_accel * tick_s) if math.isfinite(max_accel) \
         else np.full(owner.shape[0], np.inf)
     ray_owner = take_rows(owner, rays)
@@ -383,7 +383,7 @@ def limit_turn(velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
     the acceleration disk whenever ``command`` is (a reversal needs |v| <= a h, so zero is in
     the disk), and every command between the brake and the result keeps to the same rule."""
     reverse = (dot_rows(command, velocity) < 0) & (_norm(velocity) > TURN_SPEED)
-    turning = np.flatnonzero(reverse)
+    turning = reverse.nonzero()[0]
     if not turning.size:
         return command
     result = command.copy()
@@ -423,7 +423,7 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     # for the others.
     turns = len(TURNS)
     copies = 1 + turns
-    turning = np.flatnonzero(blocked)
+    turning = blocked.nonzero()[0]
     x, y = take_rows(desired[:, 0], turning), take_rows(desired[:, 1], turning)
     turned = np.empty((turns, turning.size, 2))
     turned[:, :, 0] = _TURN_COS[:, None] * x - _TURN_SIN[:, None] * y
@@ -483,7 +483,7 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     progress = dot_rows(plain, direction)
     best_progress = np.where(feasible, progress, dot_rows(start, direction))
     best = where_rows(feasible, plain, start)
-    short = np.flatnonzero((~feasible | (s < 1.0)) & ~sets.hold & ((desired[:, 0] != 0) | (desired[:, 1] != 0)))
+    short = ((~feasible | (s < 1.0)) & ~sets.hold & ((desired[:, 0] != 0) | (desired[:, 1] != 0))).nonzero()[0]
     if short.size:
         target_progress = dot_rows(take_rows(target, short), take_rows(direction, short))
         best[short] = _best_candidate(take_rows(position, short), take_rows(velocity, short), take_rows(start, short),
@@ -518,7 +518,7 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     spread = take_rows(h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h), owner)
     bound = 0.5 * norm_rows(views.link_position - take_rows(views.position, owner)) + spread
     age = views.ages()
-    stale = np.flatnonzero(age > 0)
+    stale = (age > 0).nonzero()[0]
     if stale.size:
         travel = take_rows(age, stale) * h
         moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
@@ -544,7 +544,7 @@ def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
 
     def rows_of(owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         number = take_rows(renumber, owner)
-        rows = np.flatnonzero(number >= 0)
+        rows = (number >= 0).nonzero()[0]
         return rows, take_rows(number, rows)
 
     def pick(values: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
@@ -580,7 +580,7 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     if views.link_owner.shape[0] < SLACK_SPLIT_LINKS:
         sets = constraints(views, settings)
         return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
-    binding = np.flatnonzero(~slack_links(views, settings))
+    binding = (~slack_links(views, settings)).nonzero()[0]
     sets = constraints(_link_rows(views, binding), settings)
 
     def all_constraints(robots: np.ndarray) -> Constraints:

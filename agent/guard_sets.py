@@ -75,7 +75,7 @@ def unit(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     unit = np.empty((norm.shape[0], 2))
     np.divide(vectors[:, 0], safe, out=unit[:, 0])
     np.divide(vectors[:, 1], safe, out=unit[:, 1])
-    zero = np.flatnonzero(norm == 0)
+    zero = (norm == 0).nonzero()[0]
     if zero.size:
         unit[zero] = (1.0, 0.0)
     return norm, unit
@@ -94,8 +94,8 @@ def subset(sets: Constraints, robots: np.ndarray) -> Constraints:
     disk_number = take_rows(renumber, sets.disk_owner)
     plane_number = take_rows(renumber, sets.plane_owner)
     blocking_number = take_rows(renumber, sets.blocking_owner)
-    disk = np.flatnonzero(disk_number >= 0)
-    plane = np.flatnonzero(plane_number >= 0)
+    disk = (disk_number >= 0).nonzero()[0]
+    plane = (plane_number >= 0).nonzero()[0]
     return Constraints(
         disk_owner=take_rows(disk_number, disk),
         disk_center=take_rows(sets.disk_center, disk),
@@ -190,13 +190,13 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
             - radius_all
         start_value = _norm(take_rows(x_start, o_all) - sets.disk_center) \
             + reach_all * take_rows(beta_start, o_all) - radius_all
-        active = np.flatnonzero((end_value > 0) | (start_value > 0))
+        active = ((end_value > 0) | (start_value > 0)).nonzero()[0]
         if active.size:
             o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
             p0 = take_rows(x_start, o) - take_rows(sets.disk_center, active)
             p1 = take_rows(x_end, o) - take_rows(x_start, o)
             split_o, knee_o = take_rows(split, o), take_rows(knee, o)
-            cut = np.flatnonzero(split_o & (reach > 0))
+            cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
             low, high = _disk_interval(np.concatenate([p0, take_rows(p0, cut)]),
                                        np.concatenate([p1, take_rows(p1, cut)]),
@@ -215,13 +215,13 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         limit_all = sets.plane_offset - EPS
         n0_all = dot_rows(sets.plane_normal, take_rows(x_start, o_all)) - limit_all
         n1_all = dot_rows(sets.plane_normal, take_rows(x_end, o_all)) - limit_all
-        active = np.flatnonzero((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
-                                | (n1_all + reach_all * take_rows(beta_end, o_all) > 0))
+        active = ((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
+                  | (n1_all + reach_all * take_rows(beta_end, o_all) > 0)).nonzero()[0]
         if active.size:
             o, reach = take_rows(o_all, active), take_rows(reach_all, active)
             n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
             offset_o, split_o, knee_o = take_rows(offset, o), take_rows(split, o), take_rows(knee, o)
-            cut = np.flatnonzero(split_o & (reach > 0))
+            cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
             low, high = _plane_interval(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
                                         np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
@@ -258,11 +258,11 @@ def inside(position: np.ndarray, velocity: np.ndarray, sets: Constraints, tick_s
         o = sets.disk_owner
         value = _norm(take_rows(points, o) - sets.disk_center) + sets.disk_reach_or_zero() * take_rows(beta, o)
         bad = (value > sets.disk_radius - tolerance) | (sets.disk_radius - tolerance < 0)
-        ok[take_rows(o, np.flatnonzero(bad))] = False
+        ok[take_rows(o, bad.nonzero()[0])] = False
     if sets.plane_owner.size:
         o = sets.plane_owner
         value = dot_rows(sets.plane_normal, take_rows(points, o)) + sets.plane_reach_or_zero() * take_rows(beta, o)
-        ok[take_rows(o, np.flatnonzero(value > sets.plane_offset - tolerance))] = False
+        ok[take_rows(o, (value > sets.plane_offset - tolerance).nonzero()[0])] = False
     return ok
 
 
@@ -288,7 +288,7 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         violation = np.concatenate([disk_violation, plane_violation])
         worst = np.zeros(n)
         np.maximum.at(worst, owner, violation)
-        candidates = np.flatnonzero((violation > 0) & (violation == take_rows(worst, owner)))
+        candidates = ((violation > 0) & (violation == take_rows(worst, owner))).nonzero()[0]
         if candidates.size == 0:
             break
         pick = np.full(n, -1, dtype=np.intp)

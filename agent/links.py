@@ -189,13 +189,13 @@ def update_links(
     linked[kept_rows] = True
     # candidates as update_pairs's: d < r - omega, then (with reach) d + beta_i + beta_j < r - omega
     limit = comm_range - hysteresis
-    near = np.flatnonzero(table_distance < limit)
+    near = (table_distance < limit).nonzero()[0]
     new_rows = near[~take_rows(linked, near)]
     if reach is not None and new_rows.size and np.any(reach > 0):
         new_pairs = take_rows(table.pairs, new_rows)
         gap = take_rows(table_distance, new_rows) + take_rows(reach, new_pairs[:, 0]) + take_rows(reach, new_pairs[:, 1])
         new_rows = new_rows[gap < limit]
-    broken = pairs[:0] if all_kept else take_rows(pairs, np.flatnonzero(~kept_mask))
+    broken = pairs[:0] if all_kept else take_rows(pairs, (~kept_mask).nonzero()[0])
     if new_rows.size == 0 and broken.shape[0] == 0:
         return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
     # both sorted and disjoint: insert the new rows (np.sort of the two, without sorting)
