@@ -12,7 +12,10 @@ then created only when d_ij + beta_i + beta_j < r - omega, so the guard's invari
 Psi_ij = d_ij + beta_i + beta_j < r holds from the link's first tick (with beta = 0, eq. (3)).
 
 Pure functions: the simulator keeps links as an (E, 2) array of index pairs (i < j); an
-agent keeps a set of neighbour ids. Both decide with ``link_kept``.
+agent keeps a set of neighbour ids. Both decide with ``link_kept``. The simulator's update
+(``update_links``) takes its candidate pairs from a ``PairTable`` it keeps from tick to tick
+(every pair within r + r/4, rebuilt once a robot has moved 0.45 of that skin) instead of a
+KD-tree query every tick; ``update_pairs`` is the same rule with a fresh query.
 """
 from __future__ import annotations
 
