@@ -282,10 +282,9 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     plane_limit = (sets.plane_offset - sets.plane_reach_or_zero() * take_rows(reach, sets.plane_owner)) - 2 * EPS
     y = points.copy()
     for _ in range(rounds):
-        disk_distance, disk_unit = unit(take_rows(y, sets.disk_owner) - sets.disk_center)
-        disk_violation = disk_distance - disk_limit
-        plane_violation = dot_rows(sets.plane_normal, take_rows(y, sets.plane_owner)) - plane_limit
-        violation = np.concatenate([disk_violation, plane_violation])
+        at = take_rows(y, owner)  # each constraint's robot's point: disks first, then half-planes
+        disk_distance, disk_unit = unit(at[:k] - sets.disk_center)
+        violation = np.concatenate([disk_distance - disk_limit, dot_rows(sets.plane_normal, at[k:]) - plane_limit])
         worst = np.zeros(n)
         np.maximum.at(worst, owner, violation)
         candidates = ((violation > 0) & (violation == take_rows(worst, owner))).nonzero()[0]
@@ -295,14 +294,9 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         pick[take_rows(owner, candidates)] = candidates  # one most violated constraint per robot
         chosen = pick[pick >= 0]
         moved = take_rows(owner, chosen)
-        is_disk = chosen < k
-        disk_index = chosen[is_disk]
-        plane_index = chosen[~is_disk] - k
-        correction = np.empty((chosen.shape[0], 2))
-        correction[is_disk] = scale_rows(-take_rows(disk_violation, disk_index), take_rows(disk_unit, disk_index))
-        correction[~is_disk] = scale_rows(-take_rows(plane_violation, plane_index),
-                                          take_rows(sets.plane_normal, plane_index))
-        y[moved] = take_rows(y, moved) + correction
+        # disk: radially (its unit offset), half-plane: along its normal
+        toward = np.concatenate([disk_unit, sets.plane_normal])
+        y[moved] = take_rows(y, moved) + scale_rows(-take_rows(violation, chosen), take_rows(toward, chosen))
     return y
 
 
