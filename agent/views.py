@@ -103,13 +103,23 @@ def take_rows(values: np.ndarray, index: np.ndarray) -> np.ndarray:
 def where_rows(mask: np.ndarray, chosen: np.ndarray | float, other: np.ndarray | float) -> np.ndarray:
     """``np.where(mask[:, None], chosen, other)``: (E, 2) rows of ``chosen`` where ``mask``
     (E,), else of ``other``; each an (E, 2) array or a scalar."""
-    if (isinstance(chosen, np.ndarray) and isinstance(other, np.ndarray) and chosen.dtype == np.float64
-            and other.dtype == np.float64 and chosen.ndim == 2 and other.ndim == 2 and chosen.shape[1] == 2
-            and other.shape[1] == 2 and chosen.flags.c_contiguous and other.flags.c_contiguous):
+    first, second = _as_items(chosen), _as_items(other)
+    if first is not None and second is not None and not (np.ndim(first) == 0 and np.ndim(second) == 0):
         # one 16-byte item per row: a plain 1-D select
-        picked = np.where(mask, chosen.view(np.complex128)[:, 0], other.view(np.complex128)[:, 0])
-        return picked.view(np.float64).reshape(-1, 2)
+        return np.where(mask, first, second).view(np.float64).reshape(-1, 2)
     return np.where(np.asarray(mask)[:, None], chosen, other)
+
+
+def _as_items(rows: np.ndarray | float) -> np.ndarray | complex | None:
+    """A C-contiguous float (E, 2) array as (E,) complex items (a view), a float scalar as the
+    item (value, value); None for anything else."""
+    if isinstance(rows, np.ndarray):
+        if rows.dtype == np.float64 and rows.ndim == 2 and rows.shape[1] == 2 and rows.flags.c_contiguous:
+            return rows.view(np.complex128)[:, 0]
+        return None
+    if isinstance(rows, float):
+        return complex(rows, rows)
+    return None
 
 
 def scale_rows(factor: np.ndarray, vectors: np.ndarray) -> np.ndarray:

@@ -112,6 +112,7 @@ def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
     assert same(scale_rows(factor, first), factor[:, None] * first)
     assert same(where_rows(mask, first, second), np.where(mask[:, None], first, second))
     assert same(where_rows(mask, first, 0.0), np.where(mask[:, None], first, 0.0))
+    assert same(where_rows(mask, -0.0, second), np.where(mask[:, None], -0.0, second))
     assert same(where_rows(mask, first[:, ::-1], second), np.where(mask[:, None], first[:, ::-1], second))
     if rows:
         assert same(take_rows(first, index), first[index])
