@@ -158,7 +158,8 @@ def rogue(workdir: Path) -> dict[str, Any]:
         run.start()
         rogue_log = (workdir / "rogue.out").open("w")
         process = subprocess.Popen([sys.executable, "-m", "sim.lab.rogue", "--swarm", run.swarm,
-                                    "--victim", "r5", "--seconds", str(DURATION_S + 10), *run.network("rogue")],
+                                    "--victim", "r5", "--seconds", str(DURATION_S + 10), *run.network("rogue"),
+                                    *(["--datagram-peers", *run.datagram_addresses.values()] if run.datagram_addresses else [])],
                                    stdout=rogue_log, stderr=subprocess.STDOUT, cwd=ROOT)
         try:
             result = run.wait_result(DURATION_S + 60)

@@ -103,7 +103,8 @@ def test_a_rogue_publisher_moves_nobody_and_is_counted(tmp_path):
     with SwarmRun(tmp_path, scenario, duration_s=DURATION_S, mcap=mcap, extra_nodes=["rogue"]) as run:
         run.start()
         rogue = subprocess.Popen([sys.executable, "-m", "sim.lab.rogue", "--swarm", run.swarm,
-                                  "--victim", "r5", "--seconds", str(DURATION_S + 20), *run.network("rogue")],
+                                  "--victim", "r5", "--seconds", str(DURATION_S + 20), *run.network("rogue"),
+                                  *(["--datagram-peers", *run.datagram_addresses.values()] if run.datagram_addresses else [])],
                                  cwd=ROOT, stdout=subprocess.PIPE, text=True)
         try:
             result = run.wait_result(DURATION_S + 40)

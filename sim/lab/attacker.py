@@ -42,6 +42,27 @@ from typing import Any
 ATTACKS = ("release", "lockout", "impersonate", "token", "ghost")
 
 
+class DatagramForger:
+    """Forged states as datagram frames (agent.transport.datagrams) to agents' UDP ports:
+    ``send(robot, beacon, payload)`` sends the frame naming ``robot`` to every address and
+    returns how many it sent. No key needed: a frame is not signed, its envelope is."""
+
+    def __init__(self, swarm: str, addresses: list[str]) -> None:
+        from agent.transport.datagrams import parse_address
+
+        self.swarm = swarm
+        self.addresses = [parse_address(a) for a in addresses]
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def send(self, robot: str, beacon: bool, payload: bytes) -> int:
+        from agent.transport.datagrams import encode_frame
+
+        frame = encode_frame(self.swarm, robot, beacon, payload)
+        for address in self.addresses:
+            self.socket.sendto(frame, address)
+        return len(self.addresses)
+
+
 def _unpack(payload: bytes) -> Any:
     import msgpack
 
@@ -104,10 +125,7 @@ class Attacker:
         self.prefix = f"tether/{swarm}"
         self.state_key = f"{self.prefix}/robot/{victim}/state"
         self.estop_key = f"{self.prefix}/estop"
-        from agent.transport.datagrams import parse_address
-
-        self.datagram_peers = [parse_address(a) for a in args.datagram_peers]
-        self.datagram_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.datagrams = DatagramForger(swarm, args.datagram_peers)
 
     def listen(self) -> None:
         def on_state(sample: Any) -> None:
@@ -135,13 +153,8 @@ class Attacker:
         self.session.put(key, payload)
         self.sent[what] += 1
         parts = key.split("/")
-        if self.datagram_peers and len(parts) == 5 and parts[2] == "robot" and parts[4] in ("state", "beacon"):
-            from agent.transport.datagrams import encode_frame
-
-            frame = encode_frame(self.swarm, parts[3], parts[4] == "beacon", payload)
-            for address in self.datagram_peers:
-                self.datagram_socket.sendto(frame, address)
-            self.sent[f"{what}_datagrams"] += len(self.datagram_peers)
+        if self.datagrams.addresses and len(parts) == 5 and parts[2] == "robot" and parts[4] in ("state", "beacon"):
+            self.sent[f"{what}_datagrams"] += self.datagrams.send(parts[3], parts[4] == "beacon", payload)
 
     # ------------------------------------------------------------------ one round each
 

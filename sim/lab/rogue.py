@@ -14,7 +14,9 @@ It listens to the real victim's states and, every 20 ms, publishes on
   (``unsigned``; insecure agents: ``future_time``);
 - ``garbage``: random bytes (``undecodable``).
 
-It holds no key of the fleet (sim/lab/attacker.py has the attacks of issue 12).
+It holds no key of the fleet (sim/lab/attacker.py has the attacks of issue 12). With
+``--datagram-peers HOST:PORT...`` each payload also goes to those agents' UDP ports as a
+datagram frame naming the victim (agents with datagram states hear nothing else).
 
 Prints one JSON line with what it sent, by kind, on exit.
 """
@@ -37,13 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", nargs="+", default=[])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--kinds", default="nan,replay,teleport,future,garbage")
+    parser.add_argument("--datagram-peers", nargs="+", default=[], metavar="HOST:PORT")
     args = parser.parse_args(argv)
 
     import msgpack
     import zenoh
 
     from agent.transport import state_key
-    from sim.lab.attacker import state_map
+    from sim.lab.attacker import DatagramForger, state_map
 
     from sim.lab import peer_config
 
@@ -51,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     key = state_key(args.swarm, args.victim)
     history: deque[tuple[float, bytes]] = deque(maxlen=200)
     sent: Counter[str] = Counter()
+    datagrams = DatagramForger(args.swarm, args.datagram_peers)
     session = zenoh.open(config)
     try:
         session.declare_subscriber(key, lambda s: history.append((time.monotonic(), s.payload.to_bytes())),
@@ -91,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                 payload = os.urandom(48)
             publisher.put(payload)
             sent[kind] += 1
+            if datagrams.addresses:
+                sent[f"{kind}_datagrams"] += datagrams.send(args.victim, False, payload)
     finally:
         session.close()
     print(json.dumps({"sent": dict(sent)}), flush=True)
