@@ -228,3 +228,38 @@ def test_a_transport_whose_datagram_address_is_taken_fails_to_open_cleanly() -> 
             "transport.close()\n")
         result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert result.stdout.startswith("OSError"), (result.stdout, result.stderr[-1000:])
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("path", ["zenoh", "datagrams"])
+def test_the_fault_layer_delays_beacons_as_it_delays_states(peers, path) -> None:
+    # The receiver follows "near" only: "far" reaches it by beacons alone. With a 0.25 s
+    # added delay both arrive at least that late, on either path.
+    swarm = new_swarm()
+    port = free_port()
+    udp = {name: udp_port() for name in ("l", "near", "far")}
+
+    def options(name: str) -> list[str]:
+        if path == "zenoh":
+            return []
+        return ["--datagram-listen", f"127.0.0.1:{udp[name]}",
+                *[a for other, p in udp.items() if other != name for a in ("--datagram-peer", f"127.0.0.1:{p}")]]
+
+    delay_s = 0.25
+    listener = peers(swarm, "l", *listen_on(port), "--delay", str(delay_s), *options("l"))
+    near = peers(swarm, "near", *connect_to(port), *options("near"))
+    far = peers(swarm, "far", *connect_to(port), *options("far"))
+    assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
+    assert listener.request(cmd="follow", ids=["near"])["followed"] == ["near"]
+    time.sleep(0.3)  # the subscription reaches the publishers (Zenoh)
+    near.request(cmd="publish", count=10, interval_s=0.01, beacon_every=5)
+    far.request(cmd="publish", count=10, interval_s=0.01, beacon_every=5)
+    assert listener.request(cmd="wait_state", id="near", seq=9, timeout_s=5)["ok"]
+    assert listener.request(cmd="wait_state", id="far", seq=5, timeout_s=5)["ok"]
+    states = listener.request(cmd="states")["states"]
+    assert states["far"]["seq"] == 5  # far's last beacon, not a state
+    for robot in ("near", "far"):
+        late_s = states[robot]["received_s"] - states[robot]["t"]
+        assert delay_s <= late_s < delay_s + 1.0, (robot, late_s)
+    stats = listener.request(cmd="stats")
+    assert stats["accepted"] == 12 and stats["callback_errors"] == 0, stats  # 10 of near, far's 2 beacons
