@@ -115,7 +115,7 @@ def zenoh_options(args: argparse.Namespace) -> dict[str, Any]:
         given["lease_s"] = args.lease
     if getattr(args, "access_control", None) is not None:
         given["access_control"] = args.access_control
-    if getattr(args, "datagram_peers", None) and not getattr(args, "datagram_listen", None):
+    if hasattr(args, "datagram_listen") and args.datagram_peers and not args.datagram_listen:
         raise InputError("--datagram-peers needs --datagram-listen HOST:PORT")
     if getattr(args, "datagram_listen", None):
         from agent.transport.datagrams import parse_address
@@ -340,6 +340,9 @@ def _estop(parser: argparse.ArgumentParser) -> None:
                         help="longest wait for a matching subscriber (default 3)")
     parser.add_argument("--repeat-for", type=float, default=0.5, metavar="SECONDS",
                         help="keep repeating the message this long (default 0.5)")
+    parser.add_argument("--datagram-peers", nargs="+", default=[], metavar="HOST:PORT",
+                        help="also send it as UDP datagrams to these robots' datagram addresses, first and "
+                             "with every repeat (no session to open: reaches robots through heavy loss)")
     add_trust_arguments(parser, key_help="the operator's signing key: a --reset counts only signed by an "
                                          "operator of the roster (a stop counts from anyone)")
     add_zenoh_arguments(parser)

@@ -185,6 +185,14 @@ def run_estop(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')}: {value} is not within 0..600 seconds")
     config = transport_config(args)
     trust = estop_trust(args)
+    from agent.transport.datagrams import parse_address
+
+    datagram_peers = []
+    for address in args.datagram_peers:
+        try:
+            datagram_peers.append(parse_address(address))
+        except ValueError as error:
+            raise InputError(f"--datagram-peers: {error}") from None
 
     import secrets
 
@@ -200,10 +208,37 @@ def run_estop(args: argparse.Namespace) -> int:
     what = "reset" if args.reset else "e-stop"
     # Signed: the operator's name (a release names who released it); unsigned: where from.
     sender = trust.identity.id if trust.identity is not None else f"tether estop@{socket.gethostname()}"
+
+    def message() -> bytes:
+        # A fresh time and nonce each: one repeat accepted, the others refused as replays.
+        return trust.seal(key, encode_estop(EstopMessage(reset=args.reset, sender=sender, t=time.time(),
+                                                         nonce=secrets.randbits(63))))
+
+    datagrams_sent = 0
+    udp = socket.socket(socket.AF_INET6 if any(":" in h for h, _ in datagram_peers) else socket.AF_INET,
+                        socket.SOCK_DGRAM) if datagram_peers else None
+
+    def send_datagrams() -> None:
+        # Before the session and with every repeat: a datagram needs no handshake, so a stop
+        # gets through loss that holds the session's TCP handshakes back (docs/reliability.md).
+        nonlocal datagrams_sent
+        from agent.transport.datagrams import encode_frame
+
+        frame = encode_frame(args.swarm, "estop", False, message(), estop=True)
+        for address in datagram_peers:
+            try:
+                udp.sendto(frame, address)
+                datagrams_sent += 1
+            except OSError:
+                pass
+
+    if udp is not None:
+        send_datagrams()
     try:
         session = zenoh.open(zenoh_config)
     except zenoh.ZError as error:
-        print(f"tether estop: cannot open Zenoh session: {error}", file=sys.stderr)
+        print(f"tether estop: cannot open Zenoh session: {error}"
+              + (f" ({datagrams_sent} datagrams sent)" if udp is not None else ""), file=sys.stderr)
         return 1
     with session:
         publisher = session.declare_publisher(
@@ -215,29 +250,35 @@ def run_estop(args: argparse.Namespace) -> int:
         started_s = time.monotonic()
         deadline_s = started_s + args.wait
         # matching_status is a MatchingStatus object in zenoh-python 1.x (not a bool).
+        next_datagrams_s = started_s + 0.05
         while not publisher.matching_status.matching and time.monotonic() < deadline_s:
             time.sleep(0.01)
+            if udp is not None and time.monotonic() >= next_datagrams_s:
+                send_datagrams()
+                next_datagrams_s += 0.05
         matched = publisher.matching_status.matching
         matched_after_s = time.monotonic() - started_s
         repeat_until_s = time.monotonic() + args.repeat_for
         sent = 0
         while True:
-            # A fresh time and nonce each: one repeat accepted, the others refused as replays.
-            body = encode_estop(EstopMessage(reset=args.reset, sender=sender, t=time.time(),
-                                             nonce=secrets.randbits(63)))
-            publisher.put(trust.seal(key, body))
+            publisher.put(message())
             sent += 1
+            if udp is not None:
+                send_datagrams()
             if time.monotonic() >= repeat_until_s:
                 break
             time.sleep(0.05)
         # Give the last reliable message time to leave before the session closes.
         time.sleep(0.05)
+    if udp is not None:
+        udp.close()
+    also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
     if not matched:
         print(f"tether estop: {what} published {sent} times on {key}, but no subscriber "
-              f"matched within {args.wait:g} s", file=sys.stderr)
+              f"matched within {args.wait:g} s{also}", file=sys.stderr)
         return 1
     print(f"tether estop: {what} sent on {key} ({sent} times; first subscriber matched after "
-          f"{matched_after_s * 1000:.0f} ms)")
+          f"{matched_after_s * 1000:.0f} ms{also})")
     return 0
 
 

@@ -45,7 +45,7 @@ def test_what_is_not_a_frame_is_refused() -> None:
     good = encode_frame("s", "r1", False, b"payload")
     assert decode_frame(good) is not None
     assert decode_frame(b"tds2" + good[4:]) is None  # another magic
-    assert decode_frame(good[:4] + b"\x02" + good[5:]) is None  # an unknown flag
+    assert decode_frame(good[:4] + b"\x04" + good[5:]) is None  # an unknown flag
     assert decode_frame(good[:8]) is None  # cut inside the robot id
     assert decode_frame(MAGIC + bytes((0, 0, 1)) + b"r") is None  # empty swarm
     assert decode_frame(MAGIC + bytes((0, 1)) + b"\xff" + bytes((1,)) + b"r") is None  # not ASCII
@@ -263,3 +263,42 @@ def test_the_fault_layer_delays_beacons_as_it_delays_states(peers, path) -> None
         assert delay_s <= late_s < delay_s + 1.0, (robot, late_s)
     stats = listener.request(cmd="stats")
     assert stats["accepted"] == 12 and stats["callback_errors"] == 0, stats  # 10 of near, far's 2 beacons
+
+
+@pytest.mark.integration
+def test_an_estop_sent_as_datagrams_latches_a_robot_no_zenoh_session_reaches(peers) -> None:
+    # The robot's Zenoh session reaches nobody (it listens on a port `tether estop` does not
+    # connect to): only the datagrams can stop it. A stop counts from anyone; the frame is
+    # counted, and the tool says no subscriber matched (exit 1: delivery unconfirmed).
+    import subprocess
+    import sys
+
+    swarm = new_swarm()
+    robot_udp = udp_port()
+    robot = peers(swarm, "r1", *listen_on(free_port()), "--datagram-listen", f"127.0.0.1:{robot_udp}")
+    assert not robot.request(cmd="estop")["latched"]
+    done = subprocess.run([sys.executable, "-m", "agent.cli", "estop", "--swarm", swarm, "--insecure",
+                           "--no-multicast-scouting", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", "0.5",
+                           "--datagram-peers", f"127.0.0.1:{robot_udp}"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "no subscriber matched" in done.stderr and "datagrams to 1 robots" in done.stderr, done
+    assert robot.request(cmd="wait_estop", latched=True, timeout_s=5)["ok"]
+    stats = robot.request(cmd="stats")
+    assert stats["datagrams"].get("estop", 0) >= 2 and stats["callback_errors"] == 0, stats
+    # A frame of another swarm's e-stop stops nothing here.
+    other = peers(new_swarm(), "r2", *listen_on(free_port()), "--datagram-listen", f"127.0.0.1:{udp_port()}")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        sender.sendto(encode_frame(swarm, "estop", False, b"\x00", estop=True), ("127.0.0.1", robot_udp))
+    assert not other.request(cmd="estop")["latched"]
+
+
+def test_estop_frames_round_trip_and_bad_peers_are_named() -> None:
+    frame = decode_frame(encode_frame("s", "estop", False, b"body", estop=True))
+    assert frame is not None and frame.estop and not frame.beacon and frame.payload == b"body"
+    assert not decode_frame(encode_frame("s", "r1", True, b"x")).estop
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "agent.cli", "estop", "--swarm", "s", "--insecure",
+                           "--datagram-peers", "nowhere"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.startswith("tether estop: --datagram-peers: datagram address 'nowhere'"), done

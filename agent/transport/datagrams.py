@@ -9,7 +9,7 @@ the monitor and tools read, which are still published on Zenoh).
 
 A frame is one datagram (no fragmentation beyond the IP layer's)::
 
-    MAGIC (4 bytes, b"tds1") | flags (1 byte; bit 0: beacon) |
+    MAGIC (4 bytes, b"tds1") | flags (1 byte; bit 0: beacon, bit 1: e-stop) |
     swarm length (1 byte) | swarm (ASCII) | robot id length (1 byte) | robot id (ASCII) |
     envelope (the bytes Zenoh carries on the robot's state key: signed for that key)
 
@@ -38,6 +38,10 @@ from pydantic import BaseModel, ConfigDict, field_validator
 MAGIC = b"tds1"
 """First bytes of every frame (tether datagram state, format 1)."""
 BEACON_FLAG = 0x01
+ESTOP_FLAG = 0x02
+"""The envelope is an e-stop message (stop or release; `tether estop --datagram-peers`): a
+receiver hands it to its latch as one heard on the e-stop key (a stop from anyone, a release
+only an operator's fresh one). Its robot-id chunk says who sent it, unverified."""
 MAX_CHUNK_BYTES = 255
 """Longest swarm name or robot id a frame can carry (bytes)."""
 MAX_DATAGRAM_BYTES = 65535
@@ -105,14 +109,17 @@ class Frame:
     robot_id: str
     beacon: bool
     payload: bytes
+    estop: bool = False
 
 
-def encode_frame(swarm: str, robot_id: str, beacon: bool, payload: bytes) -> bytes:
-    """The datagram carrying ``payload`` (an envelope) for ``robot_id`` of ``swarm``."""
+def encode_frame(swarm: str, robot_id: str, beacon: bool, payload: bytes, estop: bool = False) -> bytes:
+    """The datagram carrying ``payload`` (an envelope) for ``robot_id`` of ``swarm`` (with
+    ``estop``: an e-stop message, ``robot_id`` naming its sender)."""
     swarm_bytes, robot_bytes = swarm.encode("ascii"), robot_id.encode("ascii")
     if len(swarm_bytes) > MAX_CHUNK_BYTES or len(robot_bytes) > MAX_CHUNK_BYTES:
         raise ValueError(f"swarm and robot id must be at most {MAX_CHUNK_BYTES} bytes")
-    return b"".join((MAGIC, bytes((BEACON_FLAG if beacon else 0, len(swarm_bytes))), swarm_bytes,
+    flags = (BEACON_FLAG if beacon else 0) | (ESTOP_FLAG if estop else 0)
+    return b"".join((MAGIC, bytes((flags, len(swarm_bytes))), swarm_bytes,
                      bytes((len(robot_bytes),)), robot_bytes, payload))
 
 
@@ -124,7 +131,7 @@ def decode_frame(data: bytes | memoryview) -> Frame | None:
     if len(data) < header + 3 or not data.startswith(MAGIC):
         return None
     flags, swarm_length = data[header], data[header + 1]
-    if flags & ~BEACON_FLAG:
+    if flags & ~(BEACON_FLAG | ESTOP_FLAG):
         return None
     swarm_end = header + 2 + swarm_length
     if swarm_end >= len(data):
@@ -138,7 +145,7 @@ def decode_frame(data: bytes | memoryview) -> Frame | None:
         robot_id = data[swarm_end + 1:robot_end].decode("ascii")
     except UnicodeDecodeError:
         return None
-    return Frame(swarm, robot_id, bool(flags & BEACON_FLAG), data[robot_end:])
+    return Frame(swarm, robot_id, bool(flags & BEACON_FLAG), data[robot_end:], bool(flags & ESTOP_FLAG))
 
 
 def _resolve(host: str, port: int) -> tuple | None:

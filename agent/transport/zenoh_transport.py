@@ -408,6 +408,12 @@ class Transport(_LatchQueries, TransportBase):
         # signed for that sender's state key, so the decoder checks the frame's claim.
         try:
             frame = decode_frame(data)
+            if frame is not None and frame.estop and frame.swarm == self.swarm:
+                with self._lock:
+                    self._datagram_counts["estop"] += 1
+                # As on the e-stop key: fail-safe, an oversized or garbled message still stops.
+                self._receive_estop(frame.payload if len(frame.payload) <= MAX_PAYLOAD_BYTES else b"")
+                return
             verdict = None
             if frame is None or not _ROBOT_ID.fullmatch(frame.robot_id):
                 verdict = "malformed"
