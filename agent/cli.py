@@ -118,16 +118,21 @@ def zenoh_options(args: argparse.Namespace) -> dict[str, Any]:
     if hasattr(args, "datagram_listen") and args.datagram_peers and not args.datagram_listen:
         raise InputError("--datagram-peers needs --datagram-listen HOST:PORT")
     if getattr(args, "datagram_listen", None):
-        from agent.transport.datagrams import parse_address
-
-        for flag, addresses in (("--datagram-listen", [args.datagram_listen]), ("--datagram-peers", args.datagram_peers)):
-            for address in addresses:
-                try:
-                    parse_address(address)
-                except ValueError as error:
-                    raise InputError(f"{flag}: {error}") from None
+        checked_addresses("--datagram-listen", [args.datagram_listen])
+        checked_addresses("--datagram-peers", args.datagram_peers)
         given["datagrams"] = {"listen": args.datagram_listen, "peers": tuple(args.datagram_peers)}
     return given
+
+
+def checked_addresses(flag: str, addresses: Sequence[str]) -> list[tuple[str, int]]:
+    """``addresses`` (``HOST:PORT``) as (host, port) pairs; InputError naming ``flag`` and the
+    allowed form for a bad one."""
+    from agent.transport.datagrams import parse_address
+
+    try:
+        return [parse_address(address) for address in addresses]
+    except ValueError as error:
+        raise InputError(f"{flag}: {error}") from None
 
 
 def transport_config(args: argparse.Namespace, **defaults: Any) -> "TransportConfig":

@@ -28,7 +28,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
-from agent.cli import DEFAULT_ROUTER_LISTEN, transport_config, trust_options, zenoh_options
+from agent.cli import DEFAULT_ROUTER_LISTEN, checked_addresses, transport_config, trust_options, zenoh_options
 from agent.errors import InputError
 
 if TYPE_CHECKING:
@@ -185,14 +185,7 @@ def run_estop(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')}: {value} is not within 0..600 seconds")
     config = transport_config(args)
     trust = estop_trust(args)
-    from agent.transport.datagrams import parse_address
-
-    datagram_peers = []
-    for address in args.datagram_peers:
-        try:
-            datagram_peers.append(parse_address(address))
-        except ValueError as error:
-            raise InputError(f"--datagram-peers: {error}") from None
+    datagram_peers = checked_addresses("--datagram-peers", args.datagram_peers)
 
     import secrets
 

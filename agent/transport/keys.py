@@ -88,6 +88,11 @@ def all_robots_key(swarm: str, topic: RobotTopic) -> str:
     return f"{KEY_PREFIX}/{checked_key_chunk('swarm', swarm)}/robot/*/{topic}"
 
 
+def is_robot_id(text: str) -> bool:
+    """``text`` is a whole valid robot id (:data:`agent.messages.ROBOT_ID_PATTERN`)."""
+    return _ID_REGEX.fullmatch(text) is not None
+
+
 def robot_id_from_key(key: str, swarm: str, topic: str) -> str | None:
     """The robot id in ``tether/<swarm>/robot/<id>/<topic>``, or None if ``key`` is not of
     that form (or the id is not a valid robot id)."""

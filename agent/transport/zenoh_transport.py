@@ -22,7 +22,6 @@ an ``atexit`` hook does not help).
 from __future__ import annotations
 
 import dataclasses
-import re
 import time
 from collections import Counter
 from typing import Any, Callable, Collection, Iterable
@@ -30,7 +29,7 @@ from typing import Any, Callable, Collection, Iterable
 import zenoh
 
 from agent.identity import Trust
-from agent.messages import MAX_PAYLOAD_BYTES, ROBOT_ID_PATTERN, StateDecoder, StateMessage, TruthMessage, encode_estop, encode_state, encode_truth
+from agent.messages import MAX_PAYLOAD_BYTES, StateDecoder, StateMessage, TruthMessage, encode_estop, encode_state, encode_truth
 from agent.transport.base import TransportBase, TransportStatistics
 from agent.transport.datagrams import DatagramLink, decode_frame, encode_frame
 from agent.transport.faults import DelayLine, FaultLayer
@@ -41,15 +40,13 @@ from agent.transport.keys import (
     checked_key_chunk,
     estop_key,
     estop_latch_key,
+    is_robot_id,
     robot_id_from_key,
     state_key,
     truth_key,
 )
 from agent.transport.observer import MAX_OBSERVED_PAYLOAD_BYTES, OBSERVED_TOPICS, Observation, ObservedTopic
 from agent.transport.zenoh_config import TransportConfig, build_zenoh_config
-
-
-_ROBOT_ID = re.compile(ROBOT_ID_PATTERN)
 
 
 class _LatchQueries:
@@ -280,8 +277,7 @@ class Transport(_LatchQueries, TransportBase):
 
     def _hears_states_of(self, sender_id: str) -> bool:
         if self._datagrams is not None:
-            followed = self._datagram_followed
-            return followed is None or sender_id in followed
+            return super()._hears_states_of(sender_id)  # by `followed`, the datagram filter
         return self._all_states_subscriber is not None or sender_id in self._state_subscribers
 
     def close(self) -> None:
@@ -415,7 +411,7 @@ class Transport(_LatchQueries, TransportBase):
                 self._receive_estop(frame.payload if len(frame.payload) <= MAX_PAYLOAD_BYTES else b"")
                 return
             verdict = None
-            if frame is None or not _ROBOT_ID.fullmatch(frame.robot_id):
+            if frame is None or not is_robot_id(frame.robot_id):
                 verdict = "malformed"
             elif frame.swarm != self.swarm:
                 verdict = "other_swarm"

@@ -197,8 +197,12 @@ class SwarmRun:
         """``--datagram-listen``/``--datagram-peers`` of ``robot`` (empty without datagrams)."""
         if robot not in self.datagram_addresses:
             return []
-        peers = [a for r, a in self.datagram_addresses.items() if r != robot]
+        peers = self.datagram_peers(robot)
         return ["--datagram-listen", self.datagram_addresses[robot], *(["--datagram-peers", *peers] if peers else [])]
+
+    def datagram_peers(self, robot: str) -> list[str]:
+        """The datagram addresses of every robot but ``robot``."""
+        return [a for r, a in self.datagram_addresses.items() if r != robot]
 
     def _prefix(self, node: str) -> list[str]:
         return [] if self.lab is None else self.lab.exec_prefix(node)
@@ -247,7 +251,7 @@ class SwarmRun:
         data = config.model_dump(mode="json")
         if robot in self.datagram_addresses:
             data["transport"]["datagrams"] = {"listen": self.datagram_addresses[robot],
-                                              "peers": [a for r, a in self.datagram_addresses.items() if r != robot]}
+                                              "peers": self.datagram_peers(robot)}
         data = _deep_update(data, json.loads(json.dumps(self.config_overrides or {})))
         data["trust"] = ({"insecure": True} if self.fleet is None else
                          {"key": str(self.fleet.key(robot)), "roster": str(self.fleet.roster)})
