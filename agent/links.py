@@ -303,3 +303,50 @@ def robots_to_follow(
         if math.hypot(float(offset[0]), float(offset[1])) < reach_m:
             chosen.add(robot)
     return frozenset(chosen)
+
+
+SEND_MARGIN_PERIODS = 2.5
+"""How many update periods of travel the send rule (``robots_to_send_to``) adds, against the
+follow rule's 1: enough that a robot sends its states every tick to every robot that may
+follow it (see there)."""
+
+
+def robots_to_send_to(
+    own_position: np.ndarray,
+    known: Mapping[str, tuple[np.ndarray, float]],
+    unknown: Iterable[str],
+    links: frozenset[str],
+    linked_to_me: Iterable[str],
+    not_seen_moving: Iterable[str],
+    sent_to: frozenset[str],
+    reach_range_m: float,
+    max_speed_mps: float,
+    update_period_s: float,
+) -> frozenset[str]:
+    """The robots one robot sends its state to every tick (the others get it on its beacon
+    ticks): a superset of the robots that follow it (``robots_to_follow`` run by each of
+    them), judged from this robot's own knowledge only.
+
+    :param known: robot id -> (its last known position [m], that position's age [s]).
+    :param unknown: robots alive or expected whose position this robot never heard.
+    :param links: this robot's linked neighbours.
+    :param linked_to_me: robots whose latest state lists this robot among its links.
+    :param not_seen_moving: robots not seen moving yet (no state of their session with a
+        non-zero velocity): before its first move a robot follows every robot.
+    :param sent_to: the robots sent to now (they stay until clearly out of reach).
+
+    Robot j follows this robot i when d_j < r + V (a_j + 2 T) (+ V T once followed), with d_j
+    the distance from j to where j last heard of i, a_j that knowledge's age, T the update
+    period. i moved at most V a_j since, so the true distance D < r + V (2 a_j + 3 T), and
+    i's distance to where it last heard of j, of age a_i, is d_i <= D + V a_i. While nothing
+    is lost j hears i at least every T (i's beacons), a_j <= T, so d_i < r + V (a_i + 5 T):
+    that is ``robots_to_follow`` with an update period of ``SEND_MARGIN_PERIODS`` = 2.5 T.
+    Robots i knows nothing of, robots not yet seen moving, linked robots and robots that
+    list i among their links are always sent to. When beacons are lost j's knowledge ages
+    and its reach widens beyond this margin: j then hears i at the beacon rate until i's own
+    rule, from j's fresh states, takes it in (j sends to i every tick, as it follows i).
+    """
+    chosen = robots_to_follow(
+        own_position, known, unknown, links, sent_to, reach_range_m, max_speed_mps,
+        SEND_MARGIN_PERIODS * update_period_s)
+    return chosen | frozenset(linked_to_me) | frozenset(not_seen_moving)

@@ -71,6 +71,7 @@ class TransportLike(Protocol):
     def connected(self) -> bool: ...
     def estop_latched(self) -> bool: ...
     def follow(self, robot_ids: Iterable[str] | None) -> None: ...
+    def send_states_to(self, robot_ids: Iterable[str] | None) -> None: ...
 
 
 class HalLike(Protocol):
@@ -274,7 +275,7 @@ class AgentRuntime:
         self._set_mode(tick, mode, stale, fault)
         self.velocity = velocity = self._actuate(tick, velocity, estop, fault)
         self.moved = self.moved or float(np.linalg.norm(velocity)) > 0.0
-        self.following.update(tick, self.moved, position, states, to_hear, self.links)
+        self.following.update(tick, self.moved, position, states, to_hear, self.links, self.robot_id)
         self.stats.ticks += 1
         self.stats.loop_time_s.append(max(self.clock() - woke, 0.0))
         return TickReport(tick, self.mode, (float(velocity[0]), float(velocity[1])), self.links, missing, stale,

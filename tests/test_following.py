@@ -17,6 +17,7 @@ TICK_S = 0.1
 class RecordingTransport:
     def __init__(self, fail: bool = False) -> None:
         self.follows: list[list[str] | None] = []
+        self.sends: list[list[str] | None] = []
         self.fail = fail
 
     def follow(self, robot_ids):
@@ -24,9 +25,13 @@ class RecordingTransport:
             raise RuntimeError("session closed")
         self.follows.append(robot_ids)
 
+    def send_states_to(self, robot_ids):
+        self.sends.append(robot_ids)
 
-def state(robot: str, tick: int, pos) -> tuple[StateMessage, float]:
-    message = StateMessage(id=robot, seq=tick, tick=tick, t=tick * TICK_S, pos=pos, heading=0.0, vel=(0.0, 0.0))
+
+def state(robot: str, tick: int, pos, vel=(0.0, 0.0), links=(), epoch: int = 0) -> tuple[StateMessage, float]:
+    message = StateMessage(id=robot, epoch=epoch, seq=tick, tick=tick, t=tick * TICK_S, pos=pos, heading=0.0, vel=vel,
+                           links=links)
     return message, 0.0
 
 
@@ -87,3 +92,31 @@ def test_a_failing_follow_is_logged_and_tried_again(caplog):
     transport.fail = False
     unit.update(12, True, np.zeros(2), {}, ["c"], frozenset())
     assert transport.follows == [["c"]]
+
+
+def test_states_go_to_all_before_the_first_move_then_to_robots_that_may_follow():
+    moving = (0.5, 0.0)
+    states = {"near": state("near", 10, (5.0, 0.0), moving), "far": state("far", 10, (30.0, 0.0), moving),
+              "still": state("still", 10, (30.0, 0.0)), "linker": state("linker", 10, (30.0, 0.0), moving, links=("me",))}
+    unit = following()
+    assert unit.recipients(10, False, np.zeros(2), states, ["ghost"], frozenset(), "me") is None
+    assert following(follow_all=True).recipients(10, True, np.zeros(2), states, ["ghost"], frozenset(), "me") is None
+    # near: 5 m < r + 5 V T; far: moving, unlinked, 30 m away; still: never seen moving (it may
+    # not have moved yet, and then it follows everyone); linker lists me; ghost: never heard
+    assert unit.recipients(10, True, np.zeros(2), states, ["ghost"], frozenset(), "me") == {"near", "still", "linker", "ghost"}
+    # a robot seen moving in an earlier session is not yet seen moving in its new one
+    states["far"] = state("far", 11, (30.0, 0.0), epoch=1)
+    assert "far" in unit.recipients(11, True, np.zeros(2), states, [], frozenset(), "me")
+
+
+def test_update_tells_the_transport_whom_to_send_to_only_on_change(caplog):
+    caplog.set_level(logging.DEBUG, logger="test.following")
+    transport = RecordingTransport()
+    unit = following(transport)
+    states = {"b": state("b", 10, (2.0, 0.0), (0.5, 0.0)), "far": state("far", 10, (40.0, 0.0), (0.5, 0.0))}
+    unit.update(10, False, np.zeros(2), states, ["b", "far"], frozenset({"b"}), "me")
+    assert transport.sends == []  # all, as it starts
+    unit.update(10, True, np.zeros(2), states, ["b", "far"], frozenset({"b"}), "me")
+    unit.update(11, True, np.zeros(2), states, ["b", "far"], frozenset({"b"}), "me")
+    assert transport.sends == [["b"]] and unit.sent_to == {"b"}
+    assert ("send_to", {"tick": 10, "robots": ["b"]}) in [(r.event, r.fields) for r in caplog.records]

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from agent.links import initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, update_links, update_pairs
+from agent.links import (initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, robots_to_send_to,
+                         update_links, update_pairs)
 
 RANGE, HYSTERESIS = 4.0, 0.1
 
@@ -130,6 +131,69 @@ def test_a_robot_not_followed_cannot_come_within_range_before_the_next_update(
         a = np.array(own) + capped(own_velocity, 1.0) * speed_mps * t
         b = now_other + capped(other_velocity, 1.0) * speed_mps * t
         assert np.linalg.norm(a - b) >= comm_range - 1e-9
+
+
+vectors = st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    own_now=st.tuples(st.floats(-10, 10), st.floats(-10, 10)),
+    other_now=st.tuples(st.floats(-10, 10), st.floats(-10, 10)),
+    own_drift=vectors, other_drift=vectors,
+    age_mine_s=st.floats(0.0, 3.0), age_theirs_fraction=st.floats(0.0, 1.0),
+    speed_mps=st.floats(0.05, 2.0), followed_by_j=st.booleans(), sent_before=st.booleans(),
+)
+def test_a_robot_sends_to_every_robot_that_may_follow_it(
+        own_now, other_now, own_drift, other_drift, age_mine_s, age_theirs_fraction, speed_mps,
+        followed_by_j, sent_before):
+    """Robot i's send rule, from i's knowledge of j, covers j's follow rule, from j's knowledge
+    of i, when j heard of i within one update period (i's beacons): both robots move at
+    most V, so each one's last known position is within V * its age of where it is now."""
+    comm_range, update_s = 4.0, 1.2
+
+    def moved_by(vector, limit):  # a displacement of length <= limit
+        vector = np.asarray(vector, dtype=float)
+        norm = float(np.linalg.norm(vector))
+        return vector * limit if norm <= 1.0 else vector * (limit / norm)
+
+    own, other = np.array(own_now), np.array(other_now)
+    age_theirs_s = age_theirs_fraction * update_s
+    other_as_i_knows = other + moved_by(other_drift, speed_mps * age_mine_s)
+    own_as_j_knows = own + moved_by(own_drift, speed_mps * age_theirs_s)
+    common = dict(reach_range_m=comm_range, max_speed_mps=speed_mps, update_period_s=update_s)
+    j_follows_i = "i" in robots_to_follow(other, {"i": (own_as_j_knows, age_theirs_s)}, unknown=[],
+                                          links=frozenset(), followed=frozenset({"i"}) if followed_by_j else frozenset(),
+                                          **common)
+    i_sends_to_j = "j" in robots_to_send_to(own, {"j": (other_as_i_knows, age_mine_s)}, unknown=[], links=frozenset(),
+                                            linked_to_me=[], not_seen_moving=[],
+                                            sent_to=frozenset({"j"}) if sent_before else frozenset(), **common)
+    assert i_sends_to_j or not j_follows_i
+
+
+def test_the_send_margin_is_tight_at_the_worst_case():
+    """j heard of i a whole update period ago and i has since moved away by V T; i's last
+    news of j is V a_i old and j has moved away from it: the largest d_i for which j still
+    follows i is r + V (a_i + 5 T), and i sends to j just inside it."""
+    r, speed, update_s, age_mine_s = 4.0, 1.0, 1.2, 0.3
+    common = dict(reach_range_m=r, max_speed_mps=speed, update_period_s=update_s)
+    distance_j_sees = r + speed * update_s + 3 * speed * update_s - 1e-6  # just inside j's followed reach
+    own_as_j_knows, other = np.array([0.0, 0.0]), np.array([distance_j_sees, 0.0])
+    assert "i" in robots_to_follow(other, {"i": (own_as_j_knows, update_s)}, unknown=[], links=frozenset(),
+                                   followed=frozenset({"i"}), **common)
+    own = own_as_j_knows - [speed * update_s, 0.0]  # i moved away since
+    other_as_i_knows = other + [speed * age_mine_s, 0.0]  # and j moved away from where i last heard of it
+    chosen = robots_to_send_to(own, {"j": (other_as_i_knows, age_mine_s)}, unknown=[], links=frozenset(),
+                               linked_to_me=[], not_seen_moving=[], sent_to=frozenset(), **common)
+    assert chosen == {"j"}
+
+
+def test_the_send_rule_always_includes_links_robots_linking_to_it_unknown_ones_and_those_not_seen_moving():
+    far = {name: (np.array([50.0, 0.0]), 0.0) for name in ("linked", "linker", "still", "gone")}
+    chosen = robots_to_send_to(np.zeros(2), far, unknown=["ghost"], links=frozenset({"linked"}), linked_to_me=["linker"],
+                               not_seen_moving=["still"], sent_to=frozenset(), reach_range_m=4.0, max_speed_mps=1.0,
+                               update_period_s=1.2)
+    assert chosen == {"linked", "linker", "still", "ghost"}  # gone: far, moving, unlinked
 
 
 def test_links_and_robots_never_heard_are_always_followed_and_followed_ones_stay_a_while():

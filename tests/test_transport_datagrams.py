@@ -73,7 +73,7 @@ def open_link(peers: tuple[str, ...] = ()) -> tuple[DatagramLink, list[bytes], t
     received: list[bytes] = []
     arrived = threading.Event()
 
-    def on_datagram(data: bytes) -> None:
+    def on_datagram(data: bytes, source: tuple) -> None:
         received.append(data)
         arrived.set()
 
@@ -87,7 +87,7 @@ def test_a_link_sends_to_every_peer_and_hands_on_what_it_receives() -> None:
     second, second_received, second_arrived = open_link()
     port_1, port_2 = first.local_address[1], second.local_address[1]
     sender = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=(f"127.0.0.1:{port_1}", f"localhost:{port_2}")),
-                          lambda data: None)
+                          lambda data, source: None)
     sender.open()
     try:
         sender.send(b"hello")
@@ -100,10 +100,34 @@ def test_a_link_sends_to_every_peer_and_hands_on_what_it_receives() -> None:
             link.close()  # twice is safe
 
 
+def test_a_state_goes_only_to_the_robots_it_is_sent_to_once_their_addresses_are_learned() -> None:
+    first, first_received, first_arrived = open_link()
+    second, second_received, second_arrived = open_link()
+    port_1, port_2 = first.local_address[1], second.local_address[1]
+    sender = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=(f"127.0.0.1:{port_1}", f"127.0.0.1:{port_2}")),
+                          lambda data, source: None)
+    sender.open()
+    try:
+        sender.learn("r1", ("127.0.0.1", port_1))
+        sender.learn("r9", ("127.0.0.1", 1))  # not a configured peer: teaches nothing
+        assert sender.robot_at(("127.0.0.1", port_1)) == "r1" and sender.robot_at(("127.0.0.1", 1)) is None
+        sender.send(b"only-unknown", frozenset({"r2"}))  # r1 is not wanted; the second peer is unknown: sent
+        sender.send(b"to-r1", frozenset({"r1"}))
+        assert second_arrived.wait(2.0) and first_arrived.wait(2.0)
+        time.sleep(0.1)
+        assert first_received == [b"to-r1"] and second_received == [b"only-unknown", b"to-r1"]
+        assert sender.counters()["withheld"] == 1 and sender.counters()["sent"] == 3
+        sender.learn("r1", ("127.0.0.1", port_2))  # r1 now sends from the other peer's address
+        assert sender.robot_at(("127.0.0.1", port_2)) == "r1" and sender.robot_at(("127.0.0.1", port_1)) is None
+    finally:
+        for link in (first, second, sender):
+            link.close()
+
+
 def test_the_largest_datagram_arrives_whole_and_a_longer_send_is_counted_failed() -> None:
     link, received, arrived = open_link()
     sender = DatagramLink(DatagramConfig(listen="127.0.0.1:0", peers=(f"127.0.0.1:{link.local_address[1]}",)),
-                          lambda data: None)
+                          lambda data, source: None)
     sender.open()
     try:
         sender.send(b"x" * 70_000)  # longer than UDP allows
@@ -120,7 +144,7 @@ def test_a_peer_name_that_does_not_resolve_is_counted_and_sending_goes_on() -> N
     target, received, arrived = open_link()
     link = DatagramLink(DatagramConfig(listen="127.0.0.1:0",
                                        peers=("no-such-host.invalid:9", f"127.0.0.1:{target.local_address[1]}")),
-                        lambda data: None)
+                        lambda data, source: None)
     link.open()
     try:
         assert link.counters()["unresolved"] == 1
@@ -133,7 +157,7 @@ def test_a_peer_name_that_does_not_resolve_is_counted_and_sending_goes_on() -> N
 
 @pytest.mark.parametrize("listen", ["127.0.0.1:0", "0.0.0.0:0"])
 def test_close_wakes_the_receive_thread_at_once(listen: str) -> None:
-    link = DatagramLink(DatagramConfig(listen=listen), lambda data: None)
+    link = DatagramLink(DatagramConfig(listen=listen), lambda data, source: None)
     link.open()
     time.sleep(0.05)
     started = time.monotonic()
@@ -146,7 +170,7 @@ def test_close_wakes_the_receive_thread_at_once(listen: str) -> None:
 def test_a_taken_listen_address_fails_to_open() -> None:
     link, _, _ = open_link()
     try:
-        taken = DatagramLink(DatagramConfig(listen=f"127.0.0.1:{link.local_address[1]}"), lambda data: None)
+        taken = DatagramLink(DatagramConfig(listen=f"127.0.0.1:{link.local_address[1]}"), lambda data, source: None)
         with pytest.raises(OSError):
             taken.open()
         taken.close()
@@ -207,6 +231,38 @@ def test_states_travel_as_datagrams_and_following_filters_them(peers) -> None:
     stats = listener.request(cmd="stats")
     assert stats["datagrams"]["other_swarm"] == 1 and stats["datagrams"]["malformed"] == 2, stats
     assert stats["rejections"] == {"id_mismatch": 1} and stats["callback_errors"] == 0, stats
+
+
+@pytest.mark.integration
+def test_a_robot_withholds_states_from_robots_it_does_not_send_to_but_never_its_beacons(peers) -> None:
+    swarm = new_swarm()
+    port = free_port()
+    udp = {name: udp_port() for name in ("l", "near", "far")}
+
+    def datagram_options(name: str) -> list[str]:
+        options = ["--datagram-listen", f"127.0.0.1:{udp[name]}"]
+        for other, other_port in udp.items():
+            if other != name:
+                options += ["--datagram-peer", f"127.0.0.1:{other_port}"]
+        return options
+
+    listener = peers(swarm, "l", *listen_on(port), *datagram_options("l"))
+    near = peers(swarm, "near", *connect_to(port), *datagram_options("near"))
+    far = peers(swarm, "far", *connect_to(port), *datagram_options("far"))
+    assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
+    near.request(cmd="publish", count=1)  # l accepts it: now l knows near's address
+    assert listener.request(cmd="wait_state", id="near", seq=0, timeout_s=5)["ok"]
+    assert listener.request(cmd="send_to", ids=[])["sending_to"] == []
+    listener.request(cmd="publish", count=10, interval_s=0.01, beacon_every=5)
+    assert far.request(cmd="wait_state", id="l", seq=9, timeout_s=5)["ok"]  # far was never heard: gets all
+    time.sleep(0.2)
+    assert near.request(cmd="stats")["datagrams"]["received"] == 2  # l's beacons (seq 0 and 5) only
+    assert near.request(cmd="states")["states"]["l"]["seq"] == 5
+    assert far.request(cmd="stats")["datagrams"]["received"] == 11  # l's 10 and near's one
+    assert listener.request(cmd="stats")["datagrams"]["withheld"] == 8
+    assert listener.request(cmd="send_to", ids=["near"])["sending_to"] == ["near"]
+    listener.request(cmd="publish", count=3, interval_s=0.01)
+    assert near.request(cmd="wait_state", id="l", seq=12, timeout_s=5)["ok"]
 
 
 @pytest.mark.integration

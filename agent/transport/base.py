@@ -151,6 +151,7 @@ class TransportBase(EstopSide, ABC):
         self._states: dict[str, tuple[StateMessage, float]] = {}
         self._awaited: set[str] = set()  # robots a gather waits for (wait_for_states)
         self._awaited_tick = 0
+        self._sending_to: frozenset[str] | None = None  # send_states_to
         self._truths: dict[str, tuple[TruthMessage, float]] = {}
         self._peers: dict[str, PeerLiveness] = {}
         self._estop = EstopStatus(latched=False, changed_s=None, sender="", messages=0)
@@ -209,6 +210,18 @@ class TransportBase(EstopSide, ABC):
     @abstractmethod
     def followed(self) -> frozenset[str] | None:
         """Robots whose states we hear (None: every robot)."""
+
+    def send_states_to(self, robot_ids: Iterable[str] | None) -> None:
+        """Send this robot's states to ``robot_ids`` only (None: to every node, as at open);
+        beacons still go to every node, and so does every state to a node not known to be
+        one of the other robots (a monitor, a robot not heard yet). The agent narrows it to
+        the robots that may follow it (``agent.following``)."""
+        self._sending_to = None if robot_ids is None else frozenset(robot_ids) - {self.robot_id}
+
+    @property
+    def sending_to(self) -> frozenset[str] | None:
+        """The robots this robot's states are sent to (None: every node)."""
+        return self._sending_to
 
     @abstractmethod
     def connected(self) -> bool:
@@ -317,16 +330,23 @@ class TransportBase(EstopSide, ABC):
             return False
         return True
 
-    def _receive_state(self, sender_id: str, payload: bytes) -> None:
-        """Decode a state heard on ``sender_id``'s key and table it if it is accepted."""
+    def _receive_state(self, sender_id: str, payload: bytes, source: tuple | None = None) -> None:
+        """Decode a state heard on ``sender_id``'s key and table it if it is accepted (and
+        then, for a datagram, learn its ``source`` address: :meth:`_accepted_from`)."""
         try:
             with self._lock:
                 self._states_received += 1
                 message = self._decoder.decode(sender_id, payload, self._state_key(sender_id))
                 if message is not None:
                     self._table_state(sender_id, message)
+            if message is not None and source is not None:
+                self._accepted_from(sender_id, source)
         except Exception:
             self._count_callback_error()
+
+    def _accepted_from(self, sender_id: str, source: tuple) -> None:
+        """A state of ``sender_id`` that came as a datagram from ``source`` was accepted
+        (transports with datagram links learn the address; others have none)."""
 
     def _table_state(self, sender_id: str, message: StateMessage) -> None:
         """Make ``message`` the latest state of ``sender_id`` (lock held) and wake a gather

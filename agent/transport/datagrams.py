@@ -22,6 +22,12 @@ signatures are what authenticates states (they are not secret).
 full socket buffer drops the datagram), a thread of its own receives. Addresses are
 ``HOST:PORT`` (``[V6]:PORT``); a peer whose host name does not resolve yet (a container not
 yet started) is retried every :data:`RESOLVE_RETRY_S` on a resolver thread.
+
+A node learns which robot sends from which of its peers' addresses (:meth:`DatagramLink.learn`:
+the transport calls it for a frame whose state it accepted, signature checked, so a lying
+frame teaches nothing) and may then send a state to some robots only
+(:meth:`DatagramLink.send` with ``robots``): addresses it has learned no robot of (a robot
+not heard yet, the monitor) get every frame.
 """
 from __future__ import annotations
 
@@ -161,17 +167,20 @@ def _resolve(host: str, port: int) -> tuple | None:
 
 class DatagramLink:
     """One node's UDP socket for datagram states: :meth:`send` from the tick loop, every
-    received datagram handed to ``on_datagram(data)`` (bytes) on the receive thread.
+    received datagram handed to ``on_datagram(data, source)`` (bytes, the sender's socket
+    address) on the receive thread.
 
     Counters (:meth:`counters`): ``sent``, ``send_failed`` (buffer full, no route, too
-    long), ``received``, ``unresolved`` (peers whose name has not resolved yet).
+    long), ``withheld`` (peers a state was not sent to: :meth:`send` with ``robots``),
+    ``received``, ``unresolved`` (peers whose name has not resolved yet).
     ``on_datagram`` must not raise and must not block."""
 
-    def __init__(self, config: DatagramConfig, on_datagram: Callable[[bytes], None]) -> None:
+    def __init__(self, config: DatagramConfig, on_datagram: Callable[[bytes, tuple], None]) -> None:
         self.config = config
         self._on_datagram = on_datagram
         self._socket: socket.socket | None = None
         self._addresses: tuple = ()
+        self._robot_at: dict[tuple, str] = {}  # peer address (host, port) -> the robot heard from it
         self._unresolved: list[tuple[str, int]] = []
         self._counters: Counter[str] = Counter()
         self._lock = threading.Lock()
@@ -217,14 +226,36 @@ class DatagramLink:
             raise RuntimeError("datagram link is not open")
         return self._socket.getsockname()
 
-    def send(self, frame: bytes) -> None:
-        """Send ``frame`` to every resolved peer, never blocking (a datagram the kernel
-        cannot take now is dropped and counted ``send_failed``)."""
+    def learn(self, robot_id: str, source: tuple) -> None:
+        """``robot_id`` sends from ``source`` (a frame of its was accepted). Only a configured
+        peer's address is learned (a frame from elsewhere redirects nothing); an address
+        heard from another robot before is taken over."""
+        address = tuple(source[:2])
+        if self._robot_at.get(address) == robot_id:
+            return
+        with self._lock:
+            if any(tuple(a[:2]) == address for a in self._addresses):
+                self._robot_at = {a: r for a, r in self._robot_at.items() if r != robot_id} | {address: robot_id}
+
+    def robot_at(self, address: tuple) -> str | None:
+        """The robot learned at peer ``address`` (host, port), if any."""
+        return self._robot_at.get(tuple(address[:2]))
+
+    def send(self, frame: bytes, robots: frozenset[str] | None = None) -> None:
+        """Send ``frame`` to every resolved peer (with ``robots``: only to the peers learned
+        to be one of them, and to those no robot was learned of), never blocking (a
+        datagram the kernel cannot take now is dropped and counted ``send_failed``)."""
         sock = self._socket
         if sock is None:
             return
-        sent = failed = 0
+        sent = failed = withheld = 0
+        robot_at = self._robot_at
         for address in self._addresses:
+            if robots is not None:
+                robot = robot_at.get(address[:2])
+                if robot is not None and robot not in robots:
+                    withheld += 1
+                    continue
             try:
                 sock.sendto(frame, socket.MSG_DONTWAIT, address)
                 sent += 1
@@ -233,6 +264,7 @@ class DatagramLink:
         with self._lock:
             self._counters["sent"] += sent
             self._counters["send_failed"] += failed
+            self._counters["withheld"] += withheld
 
     def counters(self) -> Counter[str]:
         """What was sent and received so far (a copy; zero counts left out)."""
@@ -248,7 +280,7 @@ class DatagramLink:
         view = memoryview(buffer)
         while not self._stopped.is_set():
             try:
-                length = sock.recv_into(buffer)
+                length, source = sock.recvfrom_into(buffer)
             except OSError as error:
                 if self._stopped.is_set() or error.errno in (errno.EBADF, errno.ENOTSOCK):
                     return
@@ -257,7 +289,7 @@ class DatagramLink:
                 return
             with self._lock:
                 self._counters["received"] += 1
-            self._on_datagram(bytes(view[:length]))
+            self._on_datagram(bytes(view[:length]), source)
 
     def _resolve_loop(self) -> None:
         while self._unresolved and not self._stopped.wait(RESOLVE_RETRY_S):

@@ -83,23 +83,23 @@ class DelayLine:
     sure to call :meth:`stop` (which is safe to call twice).
     """
 
-    def __init__(self, deliver: Callable[[str, bytes], None], capacity: int = 4096) -> None:
+    def __init__(self, deliver: Callable[..., None], capacity: int = 4096) -> None:
         self._deliver = deliver
-        self._items: deque[tuple[float, str, bytes]] = deque()
+        self._items: deque[tuple[float, str, bytes, tuple]] = deque()
         self._capacity = capacity
         self._condition = threading.Condition()
         self._stopped = False
         self._thread = threading.Thread(target=self._run, name="tether-fault-delay", daemon=True)
         self._thread.start()
 
-    def push(self, delay_s: float, sender_id: str, payload: bytes) -> bool:
-        """Deliver ``payload`` after ``delay_s`` seconds. True if the line was full and its
-        oldest item was dropped to make room."""
+    def push(self, delay_s: float, sender_id: str, payload: bytes, *extra: object) -> bool:
+        """Call ``deliver(sender_id, payload, *extra)`` after ``delay_s`` seconds. True if
+        the line was full and its oldest item was dropped to make room."""
         with self._condition:
             overflowed = len(self._items) >= self._capacity
             if overflowed:
                 self._items.popleft()
-            self._items.append((time.monotonic() + delay_s, sender_id, payload))
+            self._items.append((time.monotonic() + delay_s, sender_id, payload, extra))
             self._condition.notify()
         return overflowed
 
@@ -110,13 +110,13 @@ class DelayLine:
                     self._condition.wait()
                 if self._stopped:
                     return
-                due_s, sender_id, payload = self._items[0]
+                due_s, sender_id, payload, extra = self._items[0]
                 wait_s = due_s - time.monotonic()
                 if wait_s > 0:
                     self._condition.wait(wait_s)
                     continue
                 self._items.popleft()
-            self._deliver(sender_id, payload)
+            self._deliver(sender_id, payload, *extra)
 
     def stop(self) -> None:
         """Drop what is still held and end the worker thread (waits up to 2 s)."""

@@ -188,16 +188,19 @@ class InMemoryTransport(TransportBase):
     # ---------------------------------------------------------------- the surface
 
     def publish_state(self, message: StateMessage, beacon: bool = False) -> None:
-        """Deliver this robot's state to every endpoint that follows it; with ``beacon``,
-        a copy to every endpoint."""
+        """Deliver this robot's state to every endpoint that follows it (and that it sends
+        to: :meth:`send_states_to`, observers always; on a beacon tick every one); with
+        ``beacon``, a copy to every endpoint."""
         sender = self._sender("state", message.id)
         others = self._others()
         self.published.append(message)
         if beacon:
             self.beacons.append(message.tick)
         payload = self._seal(self._state_key(message.id), encode_state(message))
+        sending_to = self.sending_to
         for endpoint in others:
-            endpoint._hear_state(sender, payload, beacon=False)
+            if beacon or sending_to is None or endpoint.robot_id is None or endpoint.robot_id in sending_to:
+                endpoint._hear_state(sender, payload, beacon=False)
             if beacon:
                 endpoint._hear_state(sender, payload, beacon=True)
 

@@ -336,8 +336,9 @@ class Transport(_LatchQueries, TransportBase):
             raise RuntimeError("transport is not open or has no robot id")
         self._check_publishable("state", message.id)
         payload = self._seal(self._state_key(message.id), encode_state(message))  # a beacon is signed as the state
-        if self._datagrams is not None:
-            self._datagrams.send(encode_frame(self.swarm, message.id, beacon, payload))
+        if self._datagrams is not None:  # a beacon to every peer, a state to those it is sent to
+            self._datagrams.send(encode_frame(self.swarm, message.id, beacon, payload),
+                                 None if beacon else self.sending_to)
         self._state_publisher.put(payload)  # on Zenoh too, for the monitor and tools
         if beacon:
             self._beacon_publisher.put(payload)
@@ -390,16 +391,22 @@ class Transport(_LatchQueries, TransportBase):
         except Exception:
             self._count_callback_error()
 
-    def _deliver_state(self, sender_id: str, payload: bytes) -> None:
-        """Hand an admitted state to the decoder, now or after the fault layer's delay."""
+    def _deliver_state(self, sender_id: str, payload: bytes, source: tuple | None = None) -> None:
+        """Hand an admitted state to the decoder, now or after the fault layer's delay
+        (``source``: the datagram's sender address, learned if the state is accepted)."""
         delay_s = self.fault_layer.added_delay_s
         if delay_s > 0.0 and self._delay_line is not None:
-            if self._delay_line.push(delay_s, sender_id, payload):
+            if self._delay_line.push(delay_s, sender_id, payload, source):
                 self._count_injected("delay_overflow")
         else:
-            self._receive_state(sender_id, payload)
+            self._receive_state(sender_id, payload, source)
 
-    def _on_datagram(self, data: bytes) -> None:
+    def _accepted_from(self, sender_id: str, source: tuple) -> None:
+        datagrams = self._datagrams
+        if datagrams is not None:
+            datagrams.learn(sender_id, source)
+
+    def _on_datagram(self, data: bytes, source: tuple) -> None:
         # On the datagram link's receive thread. A frame names its sender; its envelope is
         # signed for that sender's state key, so the decoder checks the frame's claim.
         try:
@@ -425,7 +432,7 @@ class Transport(_LatchQueries, TransportBase):
                 return
             if not self._admit_state(frame.robot_id, beacon=False):
                 return
-            self._deliver_state(frame.robot_id, frame.payload)
+            self._deliver_state(frame.robot_id, frame.payload, source)
         except Exception:
             self._count_callback_error()
 

@@ -117,6 +117,9 @@ def handle(transport: Transport, request: dict, next_seq: list[int], observed: l
     if cmd == "follow":
         transport.follow(request["ids"])  # a list, or None for every robot
         return {"followed": None if transport.followed is None else sorted(transport.followed)}
+    if cmd == "send_to":
+        transport.send_states_to(request["ids"])  # a list, or None for every node
+        return {"sending_to": None if transport.sending_to is None else sorted(transport.sending_to)}
     if cmd == "publish_raw":
         # Bytes straight onto some robot's state key, bypassing the encoder.
         transport.session.put(state_key(transport.swarm, request["key_id"]), bytes.fromhex(request["hex"]))
