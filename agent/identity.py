@@ -30,10 +30,22 @@ Files (TOML, both written by ``tether keys``, :func:`make_fleet`):
 A robot id not in ``[robots]`` is never believed (``unknown_sender``); only ``[operators]``
 keys may release an e-stop. :class:`Trust` is what a transport holds: its own signing
 identity (None: it signs nothing) and the roster (None: **insecure**, nothing is verified).
+
+**Pair MACs** (datagram states only). A state a robot sends as a datagram to one known robot
+may carry, in place of the signature, a 16-byte BLAKE2b MAC of the same signed bytes under a
+key only the two of them hold (:meth:`Trust.pair_key`: X25519 of their Ed25519 keys converted
+to Curve25519, libsodium's conversion, hashed with both ids): checking one costs ~2 us where
+an Ed25519 verification costs 50-100, which is what lets 50 agents share two cores. Only
+the two robots can make it, so a third party cannot forge or redirect it; the receiver
+cannot prove it to anyone else (no non-repudiation), which nothing needs: the signed copy
+goes out on Zenoh for the monitor and the tools. Receivers accept a MAC only when told to
+(``pair_mac``: the datagram path), never on a Zenoh key.
 """
 from __future__ import annotations
 
 import base64
+import hashlib
+import hmac
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -41,6 +53,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import msgpack
+from nacl.bindings import crypto_scalarmult
 from nacl.exceptions import BadSignatureError
 from nacl.signing import SigningKey, VerifyKey
 from pydantic import ConfigDict, Field, ValidationError
@@ -51,6 +64,10 @@ from agent.schema import Section
 SIGNATURE_DOMAIN = b"tether/sig/1\x00"
 """First bytes of everything tether signs (no other protocol's signature can be taken for one)."""
 KEY_PREFIX = "ed25519:"
+PAIR_MAC_BYTES = 16
+"""Length of a pair MAC (BLAKE2b-128); a signature is 64 bytes."""
+PAIR_KEY_PERSON = b"tether-pair-v1"
+"""BLAKE2b personalisation of pair keys (domain separation from every other hash)."""
 """How a key is written in a key file or roster: this prefix, then standard base64."""
 ROSTER_VERSION = 1
 Role = Literal["robot", "operator"]
@@ -122,6 +139,12 @@ class Roster:
                 "operators": {o: _encode_key(bytes(k)) for o, k in sorted(self.operators.items())}}
 
 
+def mac_for_pair(pair_key: bytes, key_expr: str, body: bytes) -> bytes:
+    """The 16-byte MAC of ``body`` on ``key_expr`` under ``pair_key`` (the signed bytes,
+    as a signature would cover)."""
+    return hashlib.blake2b(signed_bytes(key_expr, body), key=pair_key, digest_size=PAIR_MAC_BYTES).digest()
+
+
 def verify(public_key: VerifyKey, key_expr: str, body: bytes, signature: bytes) -> bool:
     """``signature`` is ``public_key``'s signature of ``body`` on ``key_expr``."""
     try:
@@ -177,6 +200,7 @@ class Trust:
     def __init__(self, identity: SigningIdentity | None = None, roster: Roster | None = None) -> None:
         self.identity = identity
         self.roster = roster
+        self._pair_keys: dict[str, bytes | None] = {}
 
     @classmethod
     def insecure(cls) -> "Trust":
@@ -197,15 +221,48 @@ class Trust:
         name = signer if signer is not None else (self.identity.id if self.identity else "")
         return seal(self.identity, name, key_expr, body)
 
+    def pair_key(self, robot_id: str) -> bytes | None:
+        """The 32-byte key this robot shares with robot ``robot_id`` alone (None: no own key,
+        an operator's, insecure, a robot not in the roster, or a roster key that is no usable
+        curve point).
+        Both ends compute the same: BLAKE2b over X25519(own secret, its public key) and the
+        two ids in sorted order. Computed once per robot (~100 us), then cached."""
+        cached = self._pair_keys.get(robot_id, b"")
+        if cached != b"":
+            return cached
+        key = None
+        public_key = self.roster.robots.get(robot_id) if self.roster is not None else None
+        if (self.identity is not None and self.identity.role == "robot" and public_key is not None
+                and robot_id != self.identity.id):  # between two robots only
+            try:
+                shared = crypto_scalarmult(bytes(self.identity.signing_key.to_curve25519_private_key()),
+                                           bytes(public_key.to_curve25519_public_key()))
+                first, second = sorted((self.identity.id, robot_id))
+                key = hashlib.blake2b(shared + b"\x00" + first.encode() + b"\x00" + second.encode(),
+                                      digest_size=32, person=PAIR_KEY_PERSON).digest()
+            except Exception:  # a key that is not a valid point: fall back to signatures
+                key = None
+        self._pair_keys[robot_id] = key
+        return key
+
+    def seal_for(self, robot_id: str, key_expr: str, body: bytes) -> bytes | None:
+        """``body`` on ``key_expr`` in an envelope for robot ``robot_id`` only, its pair MAC
+        in place of the signature (None if there is no pair key: seal it instead)."""
+        key = self.pair_key(robot_id)
+        if key is None or self.identity is None:
+            return None
+        return msgpack.packb([self.identity.id, body, mac_for_pair(key, key_expr, body)], use_bin_type=True)
+
     def knows_robot(self, robot_id: str) -> bool:
         """``robot_id`` may speak (always, in insecure mode)."""
         return self.roster is None or robot_id in self.roster.robots
 
     def open(self, key_expr: str, payload: bytes, *, robot: str | None = None, operator: bool = False,
-             max_bytes: int = 64 * 1024) -> Opened | str:
+             max_bytes: int = 64 * 1024, pair_mac: bool = False) -> Opened | str:
         """Check an envelope heard on ``key_expr``: from robot ``robot`` (the id of the key
         expression: the signer must be that robot) or, with ``operator``, from any operator
-        of the roster. Returns :class:`Opened` or a reason of :data:`ENVELOPE_REASONS`.
+        of the roster; with ``pair_mac``, a robot's pair MAC for this node is as good as its
+        signature. Returns :class:`Opened` or a reason of :data:`ENVELOPE_REASONS`.
         Cheap checks first (shape, roster membership), then the signature. Never raises."""
         opened = open_envelope(payload, max_bytes)
         if self.roster is None and opened == "unsigned":
@@ -223,6 +280,11 @@ class Trust:
             return "unknown_sender"
         if not signature:
             return "unsigned"
+        if pair_mac and not operator and len(signature) == PAIR_MAC_BYTES:
+            key = self.pair_key(signer)
+            if key is None or not hmac.compare_digest(mac_for_pair(key, key_expr, body), signature):
+                return "bad_signature"
+            return Opened(body, signer, True)
         if not verify(public_key, key_expr, body, signature):
             return "bad_signature"
         return Opened(body, signer, True)

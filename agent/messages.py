@@ -213,12 +213,15 @@ def _validate(model: type[_WireModel], raw: dict[str, Any]) -> tuple[Any, str]:
 
 
 def open_signed(trust: Trust | None, key_expr: str, payload: bytes, max_payload_bytes: int = MAX_PAYLOAD_BYTES,
-                *, robot: str | None = None, operator: bool = False) -> tuple[bytes | None, str, Opened | None]:
+                *, robot: str | None = None, operator: bool = False,
+                pair_mac: bool = False) -> tuple[bytes | None, str, Opened | None]:
     """The body of an envelope heard on ``key_expr`` if ``trust`` believes it (None:
-    insecure): ``(body, "", opened)`` or ``(None, reason, None)``. Never raises."""
+    insecure; ``pair_mac``: a pair MAC for this node counts as a signature, see
+    agent.identity): ``(body, "", opened)`` or ``(None, reason, None)``. Never raises."""
     if len(payload) > max_payload_bytes:
         return None, "oversize", None
-    opened = (trust or _INSECURE).open(key_expr, payload, robot=robot, operator=operator, max_bytes=max_payload_bytes)
+    opened = (trust or _INSECURE).open(key_expr, payload, robot=robot, operator=operator, max_bytes=max_payload_bytes,
+                                       pair_mac=pair_mac)
     if isinstance(opened, str):
         return None, opened, None
     return opened.body, "", opened
@@ -355,9 +358,10 @@ class StateDecoder:
         Not decoded, not delivered (so they keep no silent robot alive), not a rejection."""
         self._history: dict[str, _SenderHistory] = {}
 
-    def decode(self, key_robot_id: str, payload: bytes, key_expr: str = "") -> StateMessage | None:
+    def decode(self, key_robot_id: str, payload: bytes, key_expr: str = "", pair_mac: bool = False) -> StateMessage | None:
         """Decode a payload heard on ``tether/<swarm>/robot/<key_robot_id>/state`` (or its
-        beacon key); ``key_expr`` is the state key its signature binds.
+        beacon key, or in a datagram: with ``pair_mac``, a pair MAC for this receiver counts
+        as the signature); ``key_expr`` is the state key its signature binds.
 
         Returns the state if it is well formed, signed by the robot named by the key (secure
         mode), newer than that sender's last accepted state and physically reachable from
@@ -369,7 +373,7 @@ class StateDecoder:
             if previous is not None and previous.payload == payload:
                 self.repeats += 1
                 return None
-            message, reason = self._check(key_robot_id, payload, key_expr)
+            message, reason = self._check(key_robot_id, payload, key_expr, pair_mac)
         except Exception:  # defensive: nothing may escape into a Zenoh callback
             message, reason = None, "schema"
         if message is None:
@@ -378,9 +382,10 @@ class StateDecoder:
         self.accepted += 1
         return message
 
-    def _check(self, key_robot_id: str, payload: bytes, key_expr: str) -> tuple[StateMessage | None, str]:
+    def _check(self, key_robot_id: str, payload: bytes, key_expr: str,
+               pair_mac: bool = False) -> tuple[StateMessage | None, str]:
         body, reason, _ = open_signed(self.trust, key_expr, bytes(payload), self.max_payload_bytes,
-                                      robot=key_robot_id)
+                                      robot=key_robot_id, pair_mac=pair_mac)
         if body is None:
             return None, reason
         raw, reason = _unpack_map(body, self.max_payload_bytes)

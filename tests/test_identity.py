@@ -121,6 +121,38 @@ def test_a_signature_binds_the_key_expression_and_the_body(fleet):
     assert keys["r1"].signing_key.verify_key.verify(signed_bytes(key, body), signature)
 
 
+def test_a_pair_mac_is_made_and_checked_by_its_two_robots_only(tmp_path):
+    made = make_fleet(tmp_path / "keys", ["r1", "r2", "r3"], ["operator"])
+    roster = load_roster(made.roster)
+    trusts = {name: Trust(load_key(made.key(name)), roster) for name in ("r1", "r2", "r3")}
+    assert trusts["r1"].pair_key("r2") == trusts["r2"].pair_key("r1")  # both ends derive the same
+    assert len({trusts["r1"].pair_key("r2"), trusts["r1"].pair_key("r3"), trusts["r2"].pair_key("r3")}) == 3
+    assert trusts["r1"].pair_key("ghost") is None and trusts["r1"].pair_key("r1") is None
+    assert Trust(None, roster).pair_key("r1") is None and Trust.insecure().pair_key("r1") is None
+    key = state_key("s", "r1")
+    for_r2 = trusts["r1"].seal_for("r2", key, state())
+    assert len(msgpack.unpackb(for_r2)[2]) == 16
+    opened = trusts["r2"].open(key, for_r2, robot="r1", pair_mac=True)
+    assert opened.verified and opened.body == state()
+    # not on a Zenoh key (no pair_mac), not for a third robot, not on another key, not altered
+    assert trusts["r2"].open(key, for_r2, robot="r1") == "bad_signature"
+    assert trusts["r3"].open(key, for_r2, robot="r1", pair_mac=True) == "bad_signature"
+    assert trusts["r2"].open(state_key("t", "r1"), for_r2, robot="r1", pair_mac=True) == "bad_signature"
+    signer, body, mac = msgpack.unpackb(for_r2)
+    altered = msgpack.packb([signer, state(seq=5), mac])
+    assert trusts["r2"].open(key, altered, robot="r1", pair_mac=True) == "bad_signature"
+    # r3 holds its own pair key with r2, not r1's: it cannot speak as r1 to r2
+    forged = msgpack.packb(["r1", state(), trusts["r3"].seal_for("r2", key, state())[-16:]])
+    assert trusts["r2"].open(key, forged, robot="r1", pair_mac=True) == "bad_signature"
+    # an operator's message is never taken on a pair MAC
+    operator_trust = Trust(load_key(made.key("operator")), roster)
+    assert operator_trust.seal_for("r2", estop_key("s"), b"x") is None
+    stop_with_mac = msgpack.packb(["operator", b"x", for_r2[-16:]])
+    assert trusts["r2"].open(estop_key("s"), stop_with_mac, operator=True, pair_mac=True) == "bad_signature"
+    decoder = StateDecoder(trust=trusts["r2"])
+    assert decoder.decode("r1", for_r2, key, pair_mac=True) is not None and decoder.accepted == 1
+
+
 @pytest.mark.parametrize("make, reason", [
     (lambda keys: state(), "unsigned"),  # a bare map, no envelope
     (lambda keys: seal(None, "r1", state_key("s", "r1"), state()), "unsigned"),

@@ -266,6 +266,44 @@ def test_a_robot_withholds_states_from_robots_it_does_not_send_to_but_never_its_
 
 
 @pytest.mark.integration
+def test_signed_robots_send_each_other_pair_macs_once_they_know_each_other(peers, tmp_path) -> None:
+    from agent.identity import make_fleet
+
+    fleet = make_fleet(tmp_path / "keys", ["r1", "r2", "r3"], ["operator"])
+    swarm = new_swarm()
+    port = free_port()
+    udp = {name: udp_port() for name in ("r1", "r2", "r3")}
+
+    def options(name: str) -> list[str]:
+        found = ["--datagram-listen", f"127.0.0.1:{udp[name]}", "--key", str(fleet.key(name)), "--roster", str(fleet.roster)]
+        for other, other_port in udp.items():
+            if other != name:
+                found += ["--datagram-peer", f"127.0.0.1:{other_port}"]
+        return found
+
+    r1 = peers(swarm, "r1", *listen_on(port), *options("r1"))
+    r2 = peers(swarm, "r2", *connect_to(port), *options("r2"))
+    r3 = peers(swarm, "r3", *connect_to(port), *options("r3"))
+    assert r1.request(cmd="wait_alive", ids=["r2", "r3"], timeout_s=10)["ok"]
+    r2.request(cmd="publish", count=1)  # signed (r2 knows no one yet); r1 and r3 learn r2's address
+    assert r1.request(cmd="wait_state", id="r2", seq=0, timeout_s=5)["ok"]
+    r1.request(cmd="publish", count=5, interval_s=0.01)  # to r2 with a pair MAC, signed to r3 (unknown)
+    assert r2.request(cmd="wait_state", id="r1", seq=4, timeout_s=5)["ok"]
+    assert r3.request(cmd="wait_state", id="r1", seq=4, timeout_s=5)["ok"]
+    sent = r1.request(cmd="stats")["datagrams"]
+    assert sent["sent"] == 10 and sent["personal"] == 5, sent
+    for receiver in (r2, r3):
+        stats = receiver.request(cmd="stats")
+        assert stats["accepted"] >= 5 and not stats["rejections"], stats
+    # r3 has heard both: each gets its own pair MAC from r3
+    r3.request(cmd="publish", count=1)
+    assert r2.request(cmd="wait_state", id="r3", seq=0, timeout_s=5)["ok"]
+    assert r1.request(cmd="wait_state", id="r3", seq=0, timeout_s=5)["ok"]
+    assert r3.request(cmd="stats")["datagrams"]["personal"] == 2
+    assert not r1.request(cmd="stats")["rejections"] and not r2.request(cmd="stats")["rejections"]
+
+
+@pytest.mark.integration
 def test_a_transport_whose_datagram_address_is_taken_fails_to_open_cleanly() -> None:
     import subprocess
     import sys

@@ -336,7 +336,8 @@ class TransportBase(EstopSide, ABC):
         try:
             with self._lock:
                 self._states_received += 1
-                message = self._decoder.decode(sender_id, payload, self._state_key(sender_id))
+                message = self._decoder.decode(sender_id, payload, self._state_key(sender_id),
+                                               pair_mac=source is not None)  # a datagram may carry a pair MAC
                 if message is not None:
                     self._table_state(sender_id, message)
             if message is not None and source is not None:

@@ -172,6 +172,7 @@ class DatagramLink:
 
     Counters (:meth:`counters`): ``sent``, ``send_failed`` (buffer full, no route, too
     long), ``withheld`` (peers a state was not sent to: :meth:`send` with ``robots``),
+    ``personal`` (of ``sent``, frames made for their one receiver: pair MACs),
     ``received``, ``unresolved`` (peers whose name has not resolved yet).
     ``on_datagram`` must not raise and must not block."""
 
@@ -241,30 +242,49 @@ class DatagramLink:
         """The robot learned at peer ``address`` (host, port), if any."""
         return self._robot_at.get(tuple(address[:2]))
 
-    def send(self, frame: bytes, robots: frozenset[str] | None = None) -> None:
+    def send(self, frame: bytes | Callable[[], bytes], robots: frozenset[str] | None = None,
+             personal: Callable[[str], bytes | None] | None = None) -> None:
         """Send ``frame`` to every resolved peer (with ``robots``: only to the peers learned
         to be one of them, and to those no robot was learned of), never blocking (a
-        datagram the kernel cannot take now is dropped and counted ``send_failed``)."""
+        datagram the kernel cannot take now is dropped and counted ``send_failed``).
+
+        With ``personal``, a peer learned to be robot r gets ``personal(r)`` instead (a frame
+        for r alone; None: ``frame`` after all), sent first; ``frame`` may then be a function
+        making it, called only if some peer needs it (after the personal ones)."""
         sock = self._socket
         if sock is None:
             return
-        sent = failed = withheld = 0
+        sent = failed = withheld = personal_sent = 0
         robot_at = self._robot_at
+        shared_to = []
         for address in self._addresses:
-            if robots is not None:
-                robot = robot_at.get(address[:2])
-                if robot is not None and robot not in robots:
-                    withheld += 1
-                    continue
+            robot = robot_at.get(address[:2])
+            if robot is not None and robots is not None and robot not in robots:
+                withheld += 1
+                continue
+            data = personal(robot) if personal is not None and robot is not None else None
+            if data is None:
+                shared_to.append(address)
+                continue
             try:
-                sock.sendto(frame, socket.MSG_DONTWAIT, address)
+                sock.sendto(data, socket.MSG_DONTWAIT, address)
                 sent += 1
+                personal_sent += 1
             except OSError:
                 failed += 1
+        if shared_to:
+            data = frame() if callable(frame) else frame
+            for address in shared_to:
+                try:
+                    sock.sendto(data, socket.MSG_DONTWAIT, address)
+                    sent += 1
+                except OSError:
+                    failed += 1
         with self._lock:
             self._counters["sent"] += sent
             self._counters["send_failed"] += failed
             self._counters["withheld"] += withheld
+            self._counters["personal"] += personal_sent
 
     def counters(self) -> Counter[str]:
         """What was sent and received so far (a copy; zero counts left out)."""

@@ -335,13 +335,24 @@ class Transport(_LatchQueries, TransportBase):
         if self._state_publisher is None:
             raise RuntimeError("transport is not open or has no robot id")
         self._check_publishable("state", message.id)
-        payload = self._seal(self._state_key(message.id), encode_state(message))  # a beacon is signed as the state
+        key, body = self._state_key(message.id), encode_state(message)
+        signed: list[bytes] = []
+
+        def payload() -> bytes:  # signed once, when first needed (a beacon is signed as the state)
+            if not signed:
+                signed.append(self._seal(key, body))
+            return signed[0]
+
         if self._datagrams is not None:  # a beacon to every peer, a state to those it is sent to
-            self._datagrams.send(encode_frame(self.swarm, message.id, beacon, payload),
-                                 None if beacon else self.sending_to)
-        self._state_publisher.put(payload)  # on Zenoh too, for the monitor and tools
+            def personal(robot_id: str) -> bytes | None:  # a pair MAC for a robot we know: no signature to wait for
+                sealed = self.trust.seal_for(robot_id, key, body) if self.trust.secure else None
+                return None if sealed is None else encode_frame(self.swarm, message.id, beacon, sealed)
+
+            self._datagrams.send(lambda: encode_frame(self.swarm, message.id, beacon, payload()),
+                                 None if beacon else self.sending_to, personal)
+        self._state_publisher.put(payload())  # on Zenoh too, signed, for the monitor and tools
         if beacon:
-            self._beacon_publisher.put(payload)
+            self._beacon_publisher.put(payload())
 
     def publish_truth(self, message: TruthMessage) -> None:
         """Publish this robot's ground-truth pose (simulated backends only)."""

@@ -40,6 +40,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--observe", action="store_true", help="observer mode (no --id)")
     parser.add_argument("--datagram-listen", default=None, help="HOST:PORT: states as datagrams")
     parser.add_argument("--datagram-peer", action="append", default=[], help="HOST:PORT (repeatable)")
+    parser.add_argument("--key", default=None, help="key file: sign and verify (with --roster)")
+    parser.add_argument("--roster", default=None, help="roster file (secure: every state verified)")
     return parser.parse_args()
 
 
@@ -202,7 +204,12 @@ def main() -> int:
     )
     observed: list[Observation] = []  # list.append is atomic: safe from Zenoh's threads
     observe = observed.append if args.observe else None
-    with Transport(config, swarm=args.swarm, robot_id=args.id, observe=observe) as transport:
+    trust = None
+    if args.roster is not None:
+        from agent.identity import Trust, load_key, load_roster
+
+        trust = Trust(None if args.key is None else load_key(args.key), load_roster(args.roster))
+    with Transport(config, swarm=args.swarm, robot_id=args.id, observe=observe, trust=trust) as transport:
         say({"ready": True, "zid": str(transport.session.zid())})
         next_seq = [0]
         for line in sys.stdin:
