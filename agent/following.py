@@ -60,7 +60,7 @@ class Following:
         the ``peers`` alive or expected and the ``links``."""
         if self.follow_all or not moved:
             return None
-        known = {j: (np.asarray(m.pos, dtype=float), (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
+        known = {j: (m.pos, (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
         return robots_to_follow(
             position, known, unknown=[j for j in peers if j not in known], links=links,
             followed=self.followed or frozenset(), reach_range_m=self.reach_range_m,
@@ -78,7 +78,7 @@ class Following:
                 self._seen_moving[robot] = max(message.epoch, self._seen_moving.get(robot, message.epoch))
         if self.follow_all or not moved:
             return None
-        known = {j: (np.asarray(m.pos, dtype=float), (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
+        known = {j: (m.pos, (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
         everyone = set(peers) | set(known)
         return robots_to_send_to(
             position, known, unknown=[j for j in everyone if j not in known], links=links,

@@ -19,7 +19,6 @@ KD-tree query every tick; ``update_pairs`` is the same rule with a fresh query.
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 
@@ -294,14 +293,16 @@ def robots_to_follow(
     """
     own = np.asarray(own_position, dtype=float).reshape(2)
     chosen = set(links) | set(unknown)
+    if not known:
+        return frozenset(chosen)
     travel_m = max_speed_mps * update_period_s
-    for robot, (position, age_s) in known.items():
-        reach_m = reach_range_m + max_speed_mps * max(age_s, 0.0) + 2.0 * travel_m
-        if robot in followed:
-            reach_m += travel_m
-        offset = np.asarray(position, dtype=float).reshape(2) - own
-        if math.hypot(float(offset[0]), float(offset[1])) < reach_m:
-            chosen.add(robot)
+    robots = list(known)  # one pass over arrays: an agent calls this twice a tick for every robot it knows
+    positions = np.array([known[robot][0] for robot in robots], dtype=float).reshape(-1, 2)
+    ages_s = np.array([known[robot][1] for robot in robots], dtype=float)
+    reach_m = (reach_range_m + max_speed_mps * np.maximum(ages_s, 0.0) + 2.0 * travel_m
+               + travel_m * np.array([robot in followed for robot in robots], dtype=float))
+    distance_m = np.hypot(positions[:, 0] - own[0], positions[:, 1] - own[1])
+    chosen.update(robot for robot, inside in zip(robots, (distance_m < reach_m).tolist()) if inside)
     return frozenset(chosen)
 
 

@@ -90,7 +90,15 @@ def link_endpoints(link: str, count: int) -> list[tuple[str, ...]]:
     return [swarm_endpoints("127.0.0.1", p) for p in free_dual_ports(count)]
 
 
-def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, link: str = "tcp+datagrams") -> dict:
+TOPOLOGIES = ("mesh", "router")
+"""``mesh``: every agent a Zenoh peer with an explicit endpoint to every other (a full mesh of
+N - 1 sessions each, as `tether launch` runs); ``router``: one `tether router` on this host and
+every agent a client of it (one session each, as a router per host would serve the robots of
+one machine). States go as datagrams either way (link ``tcp+datagrams``)."""
+
+
+def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, link: str = "tcp+datagrams",
+             topology: str = "mesh") -> dict:
     # The first ``count`` agents run the grid of ``count`` (they expect each other at start-up);
     # the last one joins late (discovery) from the grid of ``count + 1`` and is killed.
     scenario = workdir / f"bench{count}.toml"
@@ -113,10 +121,21 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
     def trust(robot: str) -> list[str]:
         return ["--insecure"] if fleet is None else ["--key", str(fleet.key(robot)), "--roster", str(fleet.roster)]
 
+    router_endpoint = None
+    if topology == "router":
+        router_endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+        group.start("router", [*TETHER, "router", "--listen", router_endpoint, "--no-multicast-scouting"],
+                    workdir / f"{swarm}-router.log")
+
+    def zenoh_options(index: int) -> list[str]:
+        if router_endpoint is not None:
+            return ["--mode", "client", "--connect", router_endpoint]
+        others = [e for i, pair in enumerate(endpoints) if i != index for e in pair]
+        return ["--listen", *endpoints[index], "--connect", *others]
+
     def start(index: int) -> None:
         robot = ids[index]
         logs[robot] = workdir / f"{swarm}-{robot}.log"
-        others = [e for i, pair in enumerate(endpoints) if i != index for e in pair]
         datagrams = []
         if link == "tcp+datagrams":  # every agent of the case is every other's peer
             addresses = [pair[0].split("/", 1)[1] for pair in endpoints]
@@ -124,7 +143,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
                          *[a for i, a in enumerate(addresses) if i != index]]
         processes[robot] = group.start(robot, [
             *TETHER, "agent", "--scenario", str(late_scenario if robot == late else scenario), "--id", robot, "--swarm", swarm, "--t0", str(t0),
-            "--listen", *endpoints[index], "--connect", *others, "--dead-after", "2",
+            *zenoh_options(index), "--dead-after", "2",
             *(["--lease", str(LEASE_S)] if link == "tcp+quic" else []),
             *trust(robot), *datagrams,
             "--log-level", "debug"], logs[robot]).process  # debug: one gather_miss event per missed gather
@@ -198,6 +217,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
         "agents": count,
         "signing": "on" if signing else "off",
         "link": link,
+        "topology": topology,
         "measured_s": round(measured_s, 1),
         "latency_p50_ms": statistics.median(s["latency_p50_ms"] for s in stops),
         "latency_p99_ms": max(s["latency_p99_ms"] for s in stops),
@@ -219,7 +239,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
 
 
 COLUMNS = [
-    ("agents", "agents"), ("link", "link"), ("signing", "signing"), ("latency_p50_ms", "latency p50 [ms]"), ("latency_p99_ms", "latency p99 [ms]"),
+    ("agents", "agents"), ("topology", "topology"), ("link", "link"), ("signing", "signing"), ("latency_p50_ms", "latency p50 [ms]"), ("latency_p99_ms", "latency p99 [ms]"),
     ("jitter_p50_ms", "jitter p50 [ms]"), ("jitter_p99_ms", "jitter p99 [ms]"),
     ("gather_missed_pct", "gather missed [%]"), ("gather_missed_run_pct", "gather missed, whole run [%]"),
     ("skipped_ticks", "skipped ticks"),
@@ -289,6 +309,9 @@ def main() -> int:
                         help="links between the agents: tcp+datagrams (Zenoh on TCP, states as UDP datagrams, as "
                              "tether launch), tcp (everything on Zenoh's TCP) or tcp+quic (states as QUIC datagrams); "
                              "several: one row each")
+    parser.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=["mesh"],
+                        help="mesh (every agent a peer of every other, as tether launch) or router (one router on "
+                             "this host, agents its clients); several: one row each")
     parser.add_argument("--write-docs", action="store_true", help="update docs/benchmarks.md")
     args = parser.parse_args()
     rows = []
@@ -300,8 +323,9 @@ def main() -> int:
         workdir.mkdir(parents=True, exist_ok=True)
         for count in args.agents:
             for _ in range(args.repeats):
-                for signing, link in ((s, k) for s in args.signing for k in args.link):
-                    row = run_case(count, args.seconds, workdir, signing == "on", link)
+                for signing, link, topology in ((s, k, t) for s in args.signing for k in args.link
+                                                for t in args.topology):
+                    row = run_case(count, args.seconds, workdir, signing == "on", link, topology)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
     text = markdown(rows, args.seconds, busy_before_pct)

@@ -350,8 +350,11 @@ class Transport(_LatchQueries, TransportBase):
 
             self._datagrams.send(lambda: encode_frame(self.swarm, message.id, beacon, payload()),
                                  None if beacon else self.sending_to, personal)
-        self._state_publisher.put(payload())  # on Zenoh too, signed, for the monitor and tools
-        if beacon:
+        # On Zenoh too, signed, for the monitor and tools (and, without datagrams, for every
+        # robot): only if some subscriber matches, so nobody listening costs no signature.
+        if _heard(self._state_publisher):
+            self._state_publisher.put(payload())
+        if beacon and _heard(self._beacon_publisher):
             self._beacon_publisher.put(payload())
 
     def publish_truth(self, message: TruthMessage) -> None:
@@ -359,7 +362,8 @@ class Transport(_LatchQueries, TransportBase):
         if self._truth_publisher is None:
             raise RuntimeError("transport is not open or has no robot id")
         self._check_publishable("truth", message.id)
-        self._truth_publisher.put(self._seal(truth_key(self.swarm, message.id), encode_truth(message)))
+        if _heard(self._truth_publisher):  # the monitor's; nobody listening costs no signature
+            self._truth_publisher.put(self._seal(truth_key(self.swarm, message.id), encode_truth(message)))
 
     def publish_estop(self, reset: bool = False, sender: str | None = None) -> None:
         """Stop every robot of the swarm (latched), or release the latch with ``reset``.
@@ -489,6 +493,15 @@ class Transport(_LatchQueries, TransportBase):
             self._observed(topic, str(sample.key_expr), data, sample.kind == zenoh.SampleKind.PUT)
         except Exception:
             self._count_callback_error()
+
+
+def _heard(publisher: zenoh.Publisher) -> bool:
+    """Some subscriber matches ``publisher``'s key now (Zenoh's matching status; a subscriber
+    it does not know of yet would not be routed to either). True if that cannot be told."""
+    try:
+        return bool(publisher.matching_status.matching)
+    except Exception:
+        return True
 
 
 def declare_observer_subscribers(
