@@ -233,6 +233,36 @@ def run_estop(args: argparse.Namespace) -> int:
         print(f"tether estop: cannot open Zenoh session: {error}"
               + (f" ({datagrams_sent} datagrams sent)" if udp is not None else ""), file=sys.stderr)
         return 1
+    published = [0]  # messages put on the e-stop key so far
+    try:
+        matched, matched_after_s = _publish_estop(session, key, args, message, udp, send_datagrams, published)
+    except zenoh.ZError as error:  # the session failed mid-run (e.g. heavy loss): say what went out
+        also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
+        print(f"tether estop: Zenoh session failed after {what} was published {published[0]} times: "
+              f"{error}{also}", file=sys.stderr)
+        return 1
+    finally:
+        if udp is not None:
+            udp.close()
+    sent = published[0]
+    also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
+    if not matched:
+        print(f"tether estop: {what} published {sent} times on {key}, but no subscriber "
+              f"matched within {args.wait:g} s{also}", file=sys.stderr)
+        return 1
+    print(f"tether estop: {what} sent on {key} ({sent} times; first subscriber matched after "
+          f"{matched_after_s * 1000:.0f} ms{also})")
+    return 0
+
+
+def _publish_estop(session: Any, key: str, args: argparse.Namespace, message: Any, udp: Any,
+                   send_datagrams: Any, published: list[int]) -> tuple[bool, float]:
+    """`tether estop`'s session part: wait up to ``--wait`` for a subscriber (sending the
+    datagrams meanwhile), then publish a fresh ``message()`` every 50 ms for ``--repeat-for``
+    seconds, counting each in ``published[0]``. Returns (a subscriber matched, after how
+    long [s])."""
+    import zenoh
+
     with session:
         publisher = session.declare_publisher(
             key,
@@ -252,10 +282,9 @@ def run_estop(args: argparse.Namespace) -> int:
         matched = publisher.matching_status.matching
         matched_after_s = time.monotonic() - started_s
         repeat_until_s = time.monotonic() + args.repeat_for
-        sent = 0
         while True:
             publisher.put(message())
-            sent += 1
+            published[0] += 1
             if udp is not None:
                 send_datagrams()
             if time.monotonic() >= repeat_until_s:
@@ -263,16 +292,7 @@ def run_estop(args: argparse.Namespace) -> int:
             time.sleep(0.05)
         # Give the last reliable message time to leave before the session closes.
         time.sleep(0.05)
-    if udp is not None:
-        udp.close()
-    also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
-    if not matched:
-        print(f"tether estop: {what} published {sent} times on {key}, but no subscriber "
-              f"matched within {args.wait:g} s{also}", file=sys.stderr)
-        return 1
-    print(f"tether estop: {what} sent on {key} ({sent} times; first subscriber matched after "
-          f"{matched_after_s * 1000:.0f} ms{also})")
-    return 0
+    return matched, matched_after_s
 
 
 def estop_trust(args: argparse.Namespace) -> Any:

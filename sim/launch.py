@@ -201,11 +201,19 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
     endpoints = [swarm_endpoints("127.0.0.1", port)[0] for port in ports]
     common = ["--swarm", swarm, "--t0", str(t0)]
     fleet = None if settings.insecure else make_run_fleet(workdir / "keys", ids)
+    # How to stop the run's robots from another shell: through their Zenoh endpoints and, so a
+    # stop gets through loss, straight to their datagram addresses.
+    stop_command = (f"tether estop --swarm {swarm} --connect {endpoints[0]} --datagram-peers "
+                    + " ".join(f"127.0.0.1:{port}" for port in ports[:len(ids)]))
     if fleet is not None and settings.show_progress:
-        console.print(f"tether launch: keys for this run in {fleet.directory} (release an e-stop with "
-                      f"--key {fleet.key('operator')} --roster {fleet.roster})")
+        console.print(f"tether launch: keys for this run in {fleet.directory}; stop: {stop_command}; release: "
+                      f"the same with --reset --key {fleet.key('operator')} --roster {fleet.roster}",
+                      soft_wrap=True, highlight=False)
     elif fleet is None:
         console.print("[red]tether launch: --insecure: nothing signed, nothing verified[/]")
+        if settings.show_progress:
+            console.print(f"tether launch: stop: {stop_command}; release: the same with --reset",
+                          soft_wrap=True, highlight=False)
 
     def trust(robot: str | None) -> list[str]:
         """A robot's key and the roster (the monitor: the roster only), or --insecure."""

@@ -223,14 +223,18 @@ def test_hostile_payloads_across_processes_are_counted(peers) -> None:
               msgpack.packb({**good.model_dump(), "t": float("nan")})],
         "c": [encode_state(good)],  # a state of "a" on c's key
     }
+    # First a good state both ways of the route: a raw put before a knows of b's subscriber
+    # goes nowhere (seen on a loaded machine).
+    a.request(cmd="publish", count=1)
+    assert b.request(cmd="wait_state", id="a", seq=0, timeout_s=5)["ok"]
     for key_id, payloads in hostile.items():
         for payload in payloads:
             a.request(cmd="publish_raw", key_id=key_id, hex=payload.hex())
     a.request(cmd="publish", count=1)
-    assert b.request(cmd="wait_state", id="a", seq=0, timeout_s=5)["ok"]
+    assert b.request(cmd="wait_state", id="a", seq=1, timeout_s=5)["ok"]
     stats = b.request(cmd="stats")
     assert stats["rejections"] == {"undecodable": 1, "wrong_version": 1, "id_mismatch": 2, "non_finite": 1}
-    assert stats["accepted"] == 1 and stats["callback_errors"] == 0
+    assert stats["accepted"] == 2 and stats["callback_errors"] == 0
 
 
 @pytest.mark.integration

@@ -172,7 +172,7 @@ class DatagramLink:
 
     Counters (:meth:`counters`): ``sent``, ``send_failed`` (buffer full, no route, too
     long), ``withheld`` (peers a state was not sent to: :meth:`send` with ``robots``),
-    ``personal`` (of ``sent``, frames made for their one receiver: pair MACs),
+    ``personal`` (frames made for their one receiver: pair MACs; sent or failed),
     ``received``, ``unresolved`` (peers whose name has not resolved yet).
     ``on_datagram`` must not raise and must not block."""
 
@@ -254,8 +254,9 @@ class DatagramLink:
         sock = self._socket
         if sock is None:
             return
-        sent = failed = withheld = personal_sent = 0
+        withheld = personal_sent = 0
         robot_at = self._robot_at
+        outgoing: list[tuple[bytes, tuple]] = []  # made first, then sent back to back
         shared_to = []
         for address in self._addresses:
             robot = robot_at.get(address[:2])
@@ -265,21 +266,19 @@ class DatagramLink:
             data = personal(robot) if personal is not None and robot is not None else None
             if data is None:
                 shared_to.append(address)
-                continue
+            else:
+                outgoing.append((data, address))
+                personal_sent += 1
+        if shared_to:
+            data = frame() if callable(frame) else frame
+            outgoing += [(data, address) for address in shared_to]
+        sent = failed = 0
+        for data, address in outgoing:
             try:
                 sock.sendto(data, socket.MSG_DONTWAIT, address)
                 sent += 1
-                personal_sent += 1
             except OSError:
                 failed += 1
-        if shared_to:
-            data = frame() if callable(frame) else frame
-            for address in shared_to:
-                try:
-                    sock.sendto(data, socket.MSG_DONTWAIT, address)
-                    sent += 1
-                except OSError:
-                    failed += 1
         with self._lock:
             self._counters["sent"] += sent
             self._counters["send_failed"] += failed

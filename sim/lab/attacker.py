@@ -93,9 +93,11 @@ def state_map(payload: bytes) -> tuple[dict[str, Any] | None, list[Any] | None]:
 
 def variants(body: dict[str, Any], envelope: list[Any] | None, signer: str) -> list[bytes]:
     """One altered state in every form a receiver might take: a bare map, an unsigned
-    envelope, the original signature on the altered body, and signed with a key of our own."""
+    envelope, a guessed pair MAC (16 random bytes: what a datagram from a known robot
+    carries, agent.identity), the original signature on the altered body, and signed with a
+    key of our own."""
     encoded = _pack(body)
-    out = [encoded, _pack([signer, encoded, b""])]
+    out = [encoded, _pack([signer, encoded, b""]), _pack([signer, encoded, os.urandom(16)])]
     if envelope is not None:
         out.append(_pack([envelope[0], encoded, envelope[2]]))
     try:
