@@ -134,12 +134,13 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     rotate,
     segment_fraction,
     stack,
+    stack_copies,
     subset,
     tile,
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, scale_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, norm_rows, put_rows, replaced, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -155,6 +156,9 @@ PREFERENCE = np.array([3, 4, 2, 5, 1, 6, 0])
 # cos and sin of each turn, as ``rotate`` computes them
 _TURN_COS = np.array([np.cos(angle) for angle in TURNS])
 _TURN_SIN = np.array([np.sin(angle) for angle in TURNS])
+# ... and of the two sides of a ray set's cone (``link_disks``)
+_CONE_COS = np.array([np.cos(angle) for angle in (0.75 * np.pi, -0.75 * np.pi)])
+_CONE_SIN = np.array([np.sin(angle) for angle in (0.75 * np.pi, -0.75 * np.pi)])
 # A command more than 90 degrees away from the one of the step in progress is at most this
 # fast while that one is faster [m/s] (``limit_turn``): no reversal at speed.
 TURN_SPEED = 0.2 * (1 - 1e-9)
@@ -191,7 +195,7 @@ def stale_estimate(known: np.ndarray, velocity: np.ndarray | None, age: np.ndarr
     moved = better.nonzero()[0]
     centre = known.copy()
     if moved.size:  # only stale states move their centre
-        centre[moved] = take_rows(known, moved) + scale_rows(0.5 * take_rows(travel, moved), take_rows(velocity, moved))
+        put_rows(centre, moved, take_rows(known, moved) + scale_rows(0.5 * take_rows(travel, moved), take_rows(velocity, moved)))
     return centre, np.where(better, capsule, drift)
 
 
@@ -252,7 +256,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     rays = ray.nonzero()[0]
     if rays.size:
         half_length = 0.5 * take_rows(ray_length, rays)
-        center[rays] = take_rows(own, rays) + scale_rows(half_length, take_rows(toward, rays))
+        put_rows(center, rays, take_rows(own, rays) + scale_rows(half_length, take_rows(toward, rays)))
         radius[rays] = half_length
         reach[rays] = 0.0
     hold = outside & ~ray
@@ -265,7 +269,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
         lone = ~confirmed & (lone_radius > 0) & (distance + reach_own <= lone_radius)
         lones = lone.nonzero()[0]
         if lones.size:
-            center[lones] = take_rows(other, lones)
+            put_rows(center, lones, take_rows(other, lones))
             radius[lones] = take_rows(lone_radius, lones)
             reach[lones] = 1.0
             hold[lones] = False
@@ -277,7 +281,12 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     ray_toward = take_rows(toward, rays)
     ray_own = take_rows(own, rays)
     cone_owner = np.concatenate([ray_owner, ray_owner])
-    cone_normal = np.concatenate([rotate(ray_toward, 0.75 * np.pi), rotate(ray_toward, -0.75 * np.pi)])
+    # rotate(ray_toward, 0.75 pi) then rotate(ray_toward, -0.75 pi), both in one pass
+    x, y = ray_toward[:, 0], ray_toward[:, 1]
+    cone_normal = np.empty((2 * rays.size, 2))
+    cones = cone_normal.reshape(2, rays.size, 2)
+    cones[:, :, 0] = _CONE_COS[:, None] * x - _CONE_SIN[:, None] * y
+    cones[:, :, 1] = _CONE_SIN[:, None] * x + _CONE_COS[:, None] * y
     cone_offset = dot_rows(cone_normal, np.concatenate([ray_own, ray_own]))
     return LinkSets(owner, center, radius, reach, hold, ray, ray_speed, cone_owner, cone_normal, cone_offset)
 
@@ -429,12 +438,14 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     turned[:, :, 0] = _TURN_COS[:, None] * x - _TURN_SIN[:, None] * y
     turned[:, :, 1] = _TURN_SIN[:, None] * x + _TURN_COS[:, None] * y
 
+    rows = np.concatenate([np.arange(n)] + [turning] * turns)
+
     def with_turns(values: np.ndarray) -> np.ndarray:  # the n robots, then the blocked ones once per turn
-        return np.concatenate([values, np.tile(take_rows(values, turning), (turns,) + (1,) * (values.ndim - 1))])
+        return take_rows(values, rows)
 
     found, reached = _search(with_turns(position), with_turns(velocity), with_turns(start),
                              _cap_length(np.concatenate([projected, turned.reshape(-1, 2)]), with_turns(length)),
-                             stack(sets, n, tile(subset(sets, turning), turning.size, turns)), motion)
+                             stack_copies(sets, turning, turns), motion)
     feasible = np.empty((copies, n), dtype=bool)
     moved = np.empty((copies, n, 2))
     feasible[0], moved[0] = found[:n], reached[:n]
@@ -532,7 +543,7 @@ def _link_rows(views: LocalViews, rows: np.ndarray) -> LocalViews:
     def pick(values: np.ndarray | None) -> np.ndarray | None:
         return None if values is None else take_rows(values, rows)
 
-    return replace(views, link_owner=take_rows(views.link_owner, rows), link_position=take_rows(views.link_position, rows),
+    return replaced(views, link_owner=take_rows(views.link_owner, rows), link_position=take_rows(views.link_position, rows),
                    link_age_ticks=pick(views.link_age_ticks), link_confirmed=pick(views.link_confirmed),
                    link_velocity=pick(views.link_velocity))
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.control import braking_travel
-from agent.views import dot_rows, norm_rows, scale_rows, take_rows
+from agent.views import dot_rows, norm_rows, put_rows, scale_rows, take_rows
 
 # Numerical slack [m]: targets are placed this far inside each constraint so round-off can
 # never put a robot on or beyond a boundary (and d < r stays strict with margin = 0).
@@ -234,7 +234,8 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
             np.maximum.at(lo, o, low)
             np.minimum.at(hi, o, high)
     feasible = lo <= hi
-    return feasible, np.where(feasible, np.clip(hi, 0.0, 1.0), 0.0)
+    # np.clip(hi, 0.0, 1.0) as its two comparisons (the same values, -0 and NaN included)
+    return feasible, np.where(feasible, np.minimum(np.maximum(0.0, hi), 1.0), 0.0)
 
 
 def _hull(low_a: np.ndarray, high_a: np.ndarray, low_b: np.ndarray, high_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -296,7 +297,7 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         moved = take_rows(owner, chosen)
         # disk: radially (its unit offset), half-plane: along its normal
         toward = np.concatenate([disk_unit, sets.plane_normal])
-        y[moved] = take_rows(y, moved) + scale_rows(-take_rows(violation, chosen), take_rows(toward, chosen))
+        put_rows(y, moved, take_rows(y, moved) + scale_rows(-take_rows(violation, chosen), take_rows(toward, chosen)))
     return y
 
 
@@ -331,6 +332,35 @@ def tile(sets: Constraints, n: int, copies: int) -> Constraints:
         disk_reach=rows(sets.disk_reach_or_zero()), plane_owner=owners(sets.plane_owner),
         plane_normal=rows(sets.plane_normal), plane_offset=rows(sets.plane_offset),
         plane_reach=rows(sets.plane_reach_or_zero()), hold=rows(sets.hold), blocking_owner=owners(sets.blocking_owner),
+    )
+
+
+def stack_copies(sets: Constraints, robots: np.ndarray, copies: int) -> Constraints:
+    """``stack(sets, n, tile(subset(sets, robots), robots.size, copies))`` (n = the robots of
+    ``sets``): the constraints of every robot, then ``copies`` copies of those of ``robots``
+    (sorted), numbered from n on; one gather per field instead of three passes."""
+    n, k = sets.hold.shape[0], robots.shape[0]
+    renumber = np.full(n, -1, dtype=np.intp)
+    renumber[robots] = np.arange(k)
+    shift = (n + k * np.arange(copies))[:, None]
+
+    def rows_and_owners(owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        number = take_rows(renumber, owner)
+        rows = (number >= 0).nonzero()[0]
+        copied = (take_rows(number, rows)[None, :] + shift).ravel()
+        return np.concatenate([np.arange(owner.shape[0])] + [rows] * copies), np.concatenate([owner, copied])
+
+    disk, disk_owner = rows_and_owners(sets.disk_owner)
+    plane, plane_owner = rows_and_owners(sets.plane_owner)
+    blocking_number = take_rows(renumber, sets.blocking_owner)
+    blocking = blocking_number[blocking_number >= 0]
+    return Constraints(
+        disk_owner=disk_owner, disk_center=take_rows(sets.disk_center, disk),
+        disk_radius=take_rows(sets.disk_radius, disk), disk_reach=take_rows(sets.disk_reach_or_zero(), disk),
+        plane_owner=plane_owner, plane_normal=take_rows(sets.plane_normal, plane),
+        plane_offset=take_rows(sets.plane_offset, plane), plane_reach=take_rows(sets.plane_reach_or_zero(), plane),
+        hold=take_rows(sets.hold, np.concatenate([np.arange(n)] + [robots] * copies)),
+        blocking_owner=np.concatenate([sets.blocking_owner, (blocking[None, :] + shift).ravel()]),
     )
 
 

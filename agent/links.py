@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.views import norm_rows, take_rows
+from agent.views import norm_rows, replaced, take_rows
 
 # Below this many robots, pairs come from a dense distance matrix; above it, from a KD-tree.
 # Agents see few robots and so never load scipy (about 35 MB of resident memory).
@@ -200,11 +200,15 @@ def update_links(
         new_rows = new_rows[gap < limit]
     broken = pairs[:0] if all_kept else take_rows(pairs, (~kept_mask).nonzero()[0])
     if new_rows.size == 0 and broken.shape[0] == 0:
-        return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
-    # both sorted and disjoint: insert the new rows (np.sort of the two, without sorting)
-    link_rows = np.insert(kept_rows, np.searchsorted(kept_rows, new_rows), new_rows) if new_rows.size else kept_rows
+        return LinkUpdate(pairs, broken, table.pairs[:0], replaced(table, links=pairs, link_rows=rows))
+    # both sorted and disjoint: their union in order is the rows marked in ``linked``
+    if new_rows.size:
+        linked[new_rows] = True
+        link_rows = linked.nonzero()[0]
+    else:
+        link_rows = kept_rows
     links = take_rows(table.pairs, link_rows)
-    return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replace(table, links=links, link_rows=link_rows))
+    return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replaced(table, links=links, link_rows=link_rows))
 
 
 def next_link_set(

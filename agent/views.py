@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Protocol
 
 import numpy as np
@@ -89,6 +89,33 @@ class LocalViews:
         return self.link_confirmed
 
 
+def replaced(obj, **changes):  # noqa: ANN001, ANN201 - any dataclass instance
+    """``dataclasses.replace(obj, **changes)``: a new instance with those fields changed.
+    For a dataclass whose fields are all ``__init__`` fields and that has no
+    ``__post_init__`` (the views, the simulator's state), the other fields are copied over
+    without running ``__init__`` again (a replace of a 20-field state costs ~5 us, this
+    ~1 us); any other object goes through ``dataclasses.replace``."""
+    names = _plain_fields(type(obj))
+    if names is None or not names.issuperset(changes):
+        return replace(obj, **changes)
+    new = object.__new__(type(obj))
+    new.__dict__.update(obj.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
+_PLAIN_FIELDS: dict[type, frozenset[str] | None] = {}
+
+
+def _plain_fields(cls: type) -> frozenset[str] | None:
+    """The field names of a dataclass ``replaced`` may copy directly, else None."""
+    if cls not in _PLAIN_FIELDS:
+        plain = hasattr(cls, "__dataclass_fields__") and not hasattr(cls, "__post_init__") \
+            and not hasattr(cls, "__slots__") and all(f.init for f in fields(cls))
+        _PLAIN_FIELDS[cls] = frozenset(f.name for f in fields(cls)) if plain else None
+    return _PLAIN_FIELDS[cls]
+
+
 # Row-wise helpers for (E,) and (E, 2) edge arrays. Each gives exactly the values of the plain
 # numpy expression in its docstring (the same floating-point operations in the same order);
 # they exist because numpy's fancy indexing, broadcasting against a column and row-wise
@@ -108,6 +135,17 @@ def where_rows(mask: np.ndarray, chosen: np.ndarray | float, other: np.ndarray |
         # one 16-byte item per row: a plain 1-D select
         return np.where(mask, first, second).view(np.float64).reshape(-1, 2)
     return np.where(np.asarray(mask)[:, None], chosen, other)
+
+
+def put_rows(target: np.ndarray, index: np.ndarray, rows: np.ndarray) -> None:
+    """``target[index] = rows`` in place, for an integer ``index`` (K,) into the rows of
+    ``target`` (E,) or (E, 2) and ``rows`` (K,) or (K, 2) (a C-contiguous float (E, 2) pair
+    of arrays is written as 16-byte items: 2-D fancy assignment costs about five times as much)."""
+    first, second = _as_items(target), _as_items(rows)
+    if isinstance(first, np.ndarray) and isinstance(second, np.ndarray):
+        first[index] = second
+    else:
+        target[index] = rows
 
 
 def _as_items(rows: np.ndarray | float) -> np.ndarray | complex | None:

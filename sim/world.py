@@ -28,7 +28,7 @@ from agent.brain import ControllerSettings, decide
 from agent.control import braking_travel
 from agent.hal import kinematics
 from agent.links import PairTable, initial_pairs, update_links
-from agent.views import LocalViews, norm_rows, take_rows, where_rows
+from agent.views import LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
 
 
 @dataclass(frozen=True)
@@ -231,7 +231,7 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
     if edge_count != 2 * state.links.shape[0] \
             or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] + 2 * added.shape[0]:
         return None
-    old_keys = state.edge_owner.astype(np.int64) * robot_count + state.edge_other
+    old_keys = state.edge_owner.astype(np.int64, copy=False) * robot_count + state.edge_other
     removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
                                    removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
     slot = np.searchsorted(old_keys, removed_keys)
@@ -246,18 +246,20 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
         return None  # an added link that is there already
     # rows of the new arrays: the kept rows of the old ones, the added ones at ``fresh``
     fresh = at + np.arange(added_keys.shape[0])
-    step = np.ones(kept.shape[0] + fresh.shape[0], dtype=np.intp)
-    step[fresh] = 0
-    source = np.cumsum(step) - 1  # the kept row before each row (-1 at the start)
-    source[fresh] = 0
-    if slot.size:
-        source = take_rows(kept, source) if kept.size else source
+    # the old row of each new row, in order (0 at the fresh ones: overwritten below)
+    old_row = np.ones(kept.shape[0] + fresh.shape[0], dtype=bool)
+    old_row[fresh] = False
+    source = np.zeros(old_row.shape[0], dtype=np.intp)
+    source[old_row] = kept
     added_owner = (added_keys // robot_count).astype(np.intp)
     added_other = (added_keys % robot_count).astype(np.intp)
 
     def merged(old: np.ndarray, new: np.ndarray | float) -> np.ndarray:
         rows = take_rows(old, source) if old.shape[0] else np.empty((source.shape[0],) + old.shape[1:], old.dtype)
-        rows[fresh] = new
+        if isinstance(new, np.ndarray):
+            put_rows(rows, fresh, new)
+        else:
+            rows[fresh] = new
         return rows
 
     return dict(
@@ -320,6 +322,23 @@ def _rekey_bodies(state: WorldState, comm_range: float) -> WorldState:
                    body_known_velocity=known_velocity)
 
 
+def _received_rows(received: np.ndarray, state: WorldState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link knowledge after delivery, for ``received`` (2E,) (True: this tick's state
+    arrived): (known positions (2E, 2) [m], known velocities (2E, 2) [m/s], ages (2E,)
+    [ticks]). The values of ``where_rows(received, fresh, old)`` and ``np.where(received, 0,
+    age + 1)``, built as the fresh rows with the (few) lost ones copied back: a row-wise
+    select over every edge costs about three times as much."""
+    lost = (~received).nonzero()[0]
+    known = take_rows(state.position, state.edge_other)
+    known_velocity = take_rows(state.velocity, state.edge_other)
+    age = np.zeros(received.shape[0], dtype=state.edge_age_ticks.dtype)
+    if lost.size:
+        put_rows(known, lost, take_rows(state.edge_known_position, lost))
+        put_rows(known_velocity, lost, take_rows(state.edge_known_velocity, lost))
+        age[lost] = take_rows(state.edge_age_ticks, lost) + 1
+    return known, known_velocity, age
+
+
 def deliver_states(state: WorldState, packet_loss: float, rng: np.random.Generator) -> WorldState:
     """Each owner receives each neighbour's tick-k state with probability 1 - packet_loss;
     a lost state leaves the old knowledge one tick older. A received state confirms the link
@@ -334,10 +353,8 @@ def deliver_states(state: WorldState, packet_loss: float, rng: np.random.Generat
     else:
         received = rng.random(owner.shape[0]) >= packet_loss
     if not tracked:
-        known = where_rows(received, take_rows(state.position, state.edge_other), state.edge_known_position)
-        known_velocity = where_rows(received, take_rows(state.velocity, state.edge_other), state.edge_known_velocity)
-        age = np.where(received, 0, state.edge_age_ticks + 1)
-        return replace(
+        known, known_velocity, age = _received_rows(received, state)
+        return replaced(
             state, edge_known_position=known, edge_known_velocity=known_velocity, edge_age_ticks=age,
             edge_confirmed=state.edge_confirmed | received,
         )
@@ -354,7 +371,7 @@ def deliver_states(state: WorldState, packet_loss: float, rng: np.random.Generat
                                    state.edge_known_velocity)
     edge_age = np.where(found, body_age[slot] if body_keys.size else 0, state.edge_age_ticks + 1)
     edge_received = found & (received[slot] if body_keys.size else False)
-    return replace(
+    return replaced(
         state,
         body_known_position=body_known,
         body_known_velocity=body_known_velocity,
@@ -493,7 +510,7 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     edges = None if links is state.links else _merged_edge_fields(state, links, broken, update.added, position, velocity)
     if edges is not None:
         changes.update(edges)
-    moved = replace(state, **changes)  # one new state: a dataclass replace costs ~20 us
+    moved = replaced(state, **changes)  # one new state: a dataclass replace costs ~20 us
     if links is not state.links and edges is None:
         moved = _rekey_edges(moved, links)
     if config.settings.robot_radius > 0:

@@ -519,3 +519,58 @@ def test_stale_body_plane_accounts_for_the_tilt_of_the_true_bisector():
         end = guard.limit_velocity(views, desired, s)[0] * tick
         worst = max(worst, float(true_j @ end / d_true) - (d_true / 2 - (radius + margin)))
     assert worst <= 1e-9
+
+
+def _random_constraints(rng: np.random.Generator, robots: int) -> guard.Constraints:
+    disks, planes = int(rng.integers(0, 4 * robots + 1)), int(rng.integers(0, 3 * robots + 1))
+    return guard.Constraints(
+        disk_owner=rng.integers(0, robots, size=disks), disk_center=rng.normal(size=(disks, 2)),
+        disk_radius=rng.normal(size=disks), disk_reach=(rng.random(disks) < 0.5).astype(float),
+        plane_owner=rng.integers(0, robots, size=planes), plane_normal=rng.normal(size=(planes, 2)),
+        plane_offset=rng.normal(size=planes), plane_reach=(rng.random(planes) < 0.5).astype(float),
+        hold=rng.random(robots) < 0.2, blocking_owner=rng.integers(0, robots, size=int(rng.integers(0, robots + 1))))
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 30), st.integers(0, 9))
+def test_stack_copies_is_stack_of_tiled_subset(seed, robots, copies):
+    """agent.guard_sets.stack_copies gives the very constraints of stack(sets, n, tile(subset(
+    sets, robots), k, copies)), in the same order."""
+    rng = np.random.default_rng(seed)
+    sets = _random_constraints(rng, robots)
+    chosen = np.flatnonzero(rng.random(robots) < 0.4)
+    expected = guard.stack(sets, robots, guard.tile(guard.subset(sets, chosen), chosen.size, copies))
+    got = guard.stack_copies(sets, chosen, copies)
+    for name in ("disk_owner", "disk_center", "disk_radius", "disk_reach", "plane_owner", "plane_normal",
+                 "plane_offset", "plane_reach", "hold", "blocking_owner"):
+        a, b = getattr(got, name), getattr(expected, name)
+        assert a.shape == b.shape and a.tobytes() == b.tobytes(), name
+
+
+@given(st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1.0])),
+                max_size=30))
+def test_step_fraction_clip_is_np_clip(values):
+    """agent.guard_sets.segment_fraction clips its fractions with np.minimum(np.maximum(0, s), 1):
+    bit for bit np.clip(s, 0, 1), signed zeros and NaN included."""
+    s = np.array(values, dtype=float)
+    assert np.minimum(np.maximum(0.0, s), 1.0).tobytes() == np.clip(s, 0.0, 1.0).tobytes()
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(0, 40))
+def test_ray_cones_are_the_rotated_directions(seed, rays):
+    """agent.guard.link_disks: the cone half-planes of the ray sets are rotate(toward, 3 pi / 4)
+    and rotate(toward, -3 pi / 4), as ``guard_sets.rotate`` computes them."""
+    rng = np.random.default_rng(seed)
+    # links a tick late at nearly r: outside their shrunk disks, ray sets toward the neighbours
+    direction = rng.normal(size=(rays, 2))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
+    age = rng.integers(1, 3, size=rays)
+    views = LocalViews(position=np.zeros((1, 2)), link_owner=np.zeros(rays, dtype=np.intp),
+                       link_position=3.99 * direction, link_age_ticks=age,
+                       velocity=np.zeros((1, 2)), link_velocity=0.1 * rng.normal(size=(rays, 2)))
+    sets = guard.link_disks(views, 4.0, 0.01, 1.0, 0.1, 2.0)
+    other, _ = guard.stale_estimate(views.link_position, views.link_velocity, age.astype(float), 1.0, 2.0, 0.1)
+    _, toward = guard.unit(other - np.zeros((rays, 2)))
+    ray_toward = toward[sets.ray]
+    expected = np.concatenate([guard.rotate(ray_toward, 0.75 * np.pi), guard.rotate(ray_toward, -0.75 * np.pi)])
+    assert rays == 0 or sets.ray.any()
+    assert sets.cone_normal.shape == expected.shape and sets.cone_normal.tobytes() == expected.tobytes()

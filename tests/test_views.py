@@ -117,3 +117,53 @@ def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
     if rows:
         assert same(take_rows(first, index), first[index])
         assert same(take_rows(factor, index), factor[index])
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(0, 300), st.integers(0, 40))
+def test_put_rows_writes_exactly_what_fancy_assignment_writes(seed, rows, count):
+    """agent.views.put_rows(target, index, values) is ``target[index] = values``, also for
+    repeated indices (the last write wins) and for arrays it cannot view as 16-byte items."""
+    from agent.views import put_rows
+
+    rng = np.random.default_rng(seed)
+    target = rng.normal(size=(rows, 2))
+    target[rng.random(rows) < 0.1] = -0.0
+    index = rng.integers(0, rows, size=count) if rows else np.zeros(0, dtype=np.intp)
+    values = rng.normal(size=(index.shape[0], 2))
+    for first, second in ((target.copy(), target.copy()), (target[:, ::-1].copy(order="F"), target[:, ::-1].copy(order="F"))):
+        put_rows(first, index, values)
+        second[index] = values
+        assert first.tobytes() == second.tobytes()
+    flat, plain = target[:, 0].copy(), target[:, 0].copy()
+    put_rows(flat, index, values[:, 1])
+    plain[index] = values[:, 1]
+    assert flat.tobytes() == plain.tobytes()
+
+
+def test_replaced_is_dataclasses_replace():
+    """agent.views.replaced: the same new instance as dataclasses.replace, the original
+    unchanged; unknown fields and dataclasses with __post_init__ go through replace."""
+    from dataclasses import dataclass, replace
+
+    from agent.views import LocalViews, replaced
+
+    views = single_robot_views(np.array([1.0, 2.0]), np.array([[3.0, 4.0]]), velocity=np.array([0.5, 0.0]))
+    moved = replaced(views, position=np.array([[0.0, 0.0]]))
+    assert type(moved) is LocalViews
+    assert moved.position.tolist() == [[0.0, 0.0]] and views.position.tolist() == [[1.0, 2.0]]
+    assert moved.link_position is views.link_position and moved.velocity is views.velocity
+    assert repr(moved) == repr(replace(views, position=np.array([[0.0, 0.0]])))
+    with pytest.raises(TypeError):
+        replaced(views, nonsense=1)
+
+    @dataclass(frozen=True)
+    class Checked:
+        value: int
+
+        def __post_init__(self) -> None:
+            if self.value < 0:
+                raise ValueError("negative")
+
+    assert replaced(Checked(1), value=2) == Checked(2)
+    with pytest.raises(ValueError):
+        replaced(Checked(1), value=-1)

@@ -202,3 +202,31 @@ def test_edges_merged_for_a_link_change_equal_edges_rebuilt_from_the_links(seed,
                  "edge_age_ticks", "edge_confirmed"):
         np.testing.assert_array_equal(getattr(merged, name), getattr(rebuilt, name), err_msg=name)
         assert getattr(merged, name).dtype == getattr(rebuilt, name).dtype, name
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(2, 80), st.floats(0.0, 1.0))
+def test_delivered_link_knowledge_is_the_row_wise_select(seed, robot_count, packet_loss):
+    """sim.world.deliver_states: the link knowledge after delivery (fresh rows copied over,
+    lost ones kept and one tick older) is bit for bit the row-wise select it replaces."""
+    from agent.views import take_rows, where_rows
+
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, 3.0 * np.sqrt(robot_count), size=(robot_count, 2))
+    state = initial_state(positions, np.zeros(robot_count), comm_range=4.0)
+    edges = state.edge_owner.shape[0]
+    state = state.__class__(**{**state.__dict__, "position": positions + rng.normal(size=(robot_count, 2)),
+                               "velocity": rng.normal(size=(robot_count, 2)),
+                               "edge_known_velocity": rng.normal(size=(edges, 2)),
+                               "edge_age_ticks": rng.integers(0, 5, size=edges)})
+    received = np.random.default_rng(seed).random(edges) >= packet_loss
+    delivered = deliver_states(state, packet_loss, np.random.default_rng(seed))
+    expected = {
+        "edge_known_position": where_rows(received, take_rows(state.position, state.edge_other), state.edge_known_position),
+        "edge_known_velocity": where_rows(received, take_rows(state.velocity, state.edge_other), state.edge_known_velocity),
+        "edge_age_ticks": np.where(received, 0, state.edge_age_ticks + 1),
+        "edge_confirmed": state.edge_confirmed | received,
+    }
+    for name, value in expected.items():
+        got = getattr(delivered, name)
+        assert got.dtype == value.dtype and got.shape == value.shape and got.tobytes() == value.tobytes(), name

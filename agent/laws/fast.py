@@ -49,7 +49,7 @@ import numpy as np
 from agent.control import braking_travel, link_weights, log_scaled_gradient_and_weights, stopping_speed
 from agent.laws import Law, LawInputs
 from agent.laws.detour import detour, leave_obstacles, weighted_centroid
-from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, scale_rows, segment_sum, where_rows
+from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, replaced, scale_rows, segment_sum, where_rows
 
 #: Obstacles are walked round this much wider than the guard's clearance [m].
 DETOUR_BUFFER_M = 0.05
@@ -67,7 +67,7 @@ def model_minimiser(views: LocalViews, direction: np.ndarray, log_scale: np.ndar
     model of phi_i through the slopes at q_i and at q_i + ``lookahead`` direction (inf: no
     minimiser; 0 for a robot without a descent direction). ``log_scale``/``bracket``: the
     gradient of log phi_i at q_i (``agent.control.log_scaled_gradient_and_weights``, of_log)."""
-    ahead = replace(views, position=views.position + lookahead * direction)
+    ahead = replaced(views, position=views.position + lookahead * direction)
     log_scale_ahead, bracket_ahead, _ = log_scaled_gradient_and_weights(ahead, comm_range, k, of_log=True)
     slope = dot_rows(bracket, direction)  # g0 / scale, < 0 along a descent direction
     slope_ahead = dot_rows(bracket_ahead, direction)
@@ -137,7 +137,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     if inputs.contact_distance > 0:
         return _body_velocity(views, inputs)
     n = views.robot_count
-    links = replace(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
+    links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
     norm = norm_rows(bracket)
