@@ -69,9 +69,10 @@ def potential_terms(views: LocalViews, comm_range: float, k: float) -> Potential
     n = views.robot_count
     link_offset = take_rows(views.position, views.link_owner) - views.link_position
     link_distance_sq = squared_norm_rows(link_offset)
-    gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n)
+    groups = views.link_groups()
+    gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n, groups)
     beta = np.maximum(0.5 * (comm_range**2 - link_distance_sq), SMALLEST_CONSTRAINT)
-    log_g = segment_sum(views.link_owner, np.log(beta), n)
+    log_g = segment_sum(views.link_owner, np.log(beta), n, groups)
     if views.obstacle_owner.size:
         obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
         obstacle_distance_sq = squared_norm_rows(obstacle_offset)
@@ -147,7 +148,7 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     n = views.robot_count
     pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
-    pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n)
+    pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n, views.link_groups())
     if views.obstacle_owner.size:
         pull = pull - segment_sum(views.obstacle_owner, scale_rows(delta_over_g, terms.obstacle_offset), n)
     if of_log:

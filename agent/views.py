@@ -88,6 +88,61 @@ class LocalViews:
             return np.ones(self.link_owner.shape[0], dtype=bool)
         return self.link_confirmed
 
+    def link_groups(self) -> OwnerGroups | None:
+        """``owner_groups(link_owner, robot_count)``, computed once per views (kept with the
+        ``link_owner`` array it was computed for, so views made from these by ``replaced``
+        with other links compute their own)."""
+        cached = self.__dict__.get("_link_groups")
+        if cached is None or cached[0] is not self.link_owner or cached[1] != self.robot_count:
+            cached = (self.link_owner, self.robot_count, owner_groups(self.link_owner, self.robot_count))
+            self.__dict__["_link_groups"] = cached
+        return cached[2]
+
+
+#: From this many edges, per-robot sums over edges sorted by owner run as scipy's compiled
+#: CSR matrix-vector product (``OwnerGroups``); below it (an agent: one robot and its
+#: neighbours, which never loads scipy) and for unsorted owners, ``np.bincount``.
+GROUPED_SUM_EDGES = 512
+
+
+@dataclass(frozen=True)
+class OwnerGroups:
+    """Edges sorted by owner as the rows of a sparse matrix: robot i's edges are
+    ``starts[i]:starts[i + 1]`` (``starts`` (N + 1,)), ``columns`` (E,) = 0..E-1, ``ones`` (E,).
+    ``sum(values)``: per-robot sums of ``values`` (E,), each row summed from 0.0 in edge order
+    (``csr_matvec``: sum += values[e] * 1.0), the additions ``np.bincount`` makes, in the same
+    order, bit for bit, about three times as fast at the simulator's sizes."""
+
+    starts: np.ndarray
+    columns: np.ndarray
+    ones: np.ndarray
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        result = np.zeros(self.starts.shape[0] - 1)
+        _csr_matvec(result.shape[0], self.columns.shape[0], self.starts, self.columns,
+                    np.ascontiguousarray(values, dtype=np.float64), self.ones, result)
+        return result
+
+
+_csr_matvec = None
+
+
+def owner_groups(owner: np.ndarray, robot_count: int) -> OwnerGroups | None:
+    """``OwnerGroups`` of ``owner`` (E,) when it has at least GROUPED_SUM_EDGES edges, is
+    sorted and in 0..robot_count-1 (and scipy is there); else None (``np.bincount``)."""
+    global _csr_matvec
+    if owner.shape[0] < GROUPED_SUM_EDGES or owner[0] < 0 or owner[-1] >= robot_count \
+            or not bool((owner[1:] >= owner[:-1]).all()):
+        return None
+    if _csr_matvec is None:
+        try:
+            from scipy.sparse._sparsetools import csr_matvec  # the loop behind csr_array @ vector
+        except ImportError:  # pragma: no cover - scipy is a simulator dependency
+            return None
+        _csr_matvec = csr_matvec
+    starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64)
+    return OwnerGroups(starts=starts, columns=np.arange(owner.shape[0], dtype=np.int64), ones=np.ones(owner.shape[0]))
+
 
 def replaced(obj, **changes):  # noqa: ANN001, ANN201 - any dataclass instance
     """``dataclasses.replace(obj, **changes)``: a new instance with those fields changed.
@@ -198,23 +253,35 @@ def norm_rows(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1])
 
 
-def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int) -> np.ndarray:
-    """Sum per-edge ``values`` (E,) or (E, d) into per-robot totals (N,) or (N, d)."""
+def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int,
+                groups: OwnerGroups | None = None) -> np.ndarray:
+    """Sum per-edge ``values`` (E,) or (E, d) into per-robot totals (N,) or (N, d)
+    (``np.bincount``; ``groups``: ``owner_groups(owner, robot_count)``, the same sums faster)."""
+    add = _adder(owner, robot_count, groups)
     if values.ndim == 1:
-        return np.bincount(owner, weights=values, minlength=robot_count)
+        return add(values)
     result = np.empty((robot_count, values.shape[1]))
     for c in range(values.shape[1]):
-        result[:, c] = np.bincount(owner, weights=values[:, c], minlength=robot_count)
+        result[:, c] = add(values[:, c])
     return result
 
 
-def segment_sum_scaled(owner: np.ndarray, factor: np.ndarray, vectors: np.ndarray, robot_count: int) -> np.ndarray:
+def segment_sum_scaled(owner: np.ndarray, factor: np.ndarray, vectors: np.ndarray, robot_count: int,
+                       groups: OwnerGroups | None = None) -> np.ndarray:
     """``segment_sum(owner, factor[:, None] * vectors, robot_count)`` for (E, 2) ``vectors``
     and (E,) ``factor``, without the (E, 2) product: (N, 2) per-robot totals."""
+    add = _adder(owner, robot_count, groups)
     result = np.empty((robot_count, 2))
-    result[:, 0] = np.bincount(owner, weights=factor * vectors[:, 0], minlength=robot_count)
-    result[:, 1] = np.bincount(owner, weights=factor * vectors[:, 1], minlength=robot_count)
+    result[:, 0] = add(factor * vectors[:, 0])
+    result[:, 1] = add(factor * vectors[:, 1])
     return result
+
+
+def _adder(owner: np.ndarray, robot_count: int, groups: OwnerGroups | None):  # noqa: ANN202
+    """values (E,) -> per-robot sums (N,): ``groups.sum`` or ``np.bincount``."""
+    if groups is not None:
+        return groups.sum
+    return lambda values: np.bincount(owner, weights=values, minlength=robot_count)
 
 
 def segment_min(owner: np.ndarray, values: np.ndarray, robot_count: int, initial: float) -> np.ndarray:

@@ -167,3 +167,44 @@ def test_replaced_is_dataclasses_replace():
     assert replaced(Checked(1), value=2) == Checked(2)
     with pytest.raises(ValueError):
         replaced(Checked(1), value=-1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.integers(0, 3000), st.booleans())
+def test_grouped_sums_are_bincount_bit_for_bit(seed, robots, edges, special):
+    """agent.views.owner_groups: per-robot sums over owner-sorted edges by scipy's CSR product
+    are np.bincount's, bit for bit (signed zeros, infinities and NaN included); unsorted or
+    out-of-range owners and small edge sets get no groups (bincount)."""
+    from agent.views import GROUPED_SUM_EDGES, owner_groups, segment_sum, segment_sum_scaled
+
+    rng = np.random.default_rng(seed)
+    owner = np.sort(rng.integers(0, robots, size=edges))
+    values = rng.normal(size=edges) * 10.0 ** rng.integers(-300, 300, size=edges)
+    vectors = rng.normal(size=(edges, 2))
+    if special and edges:
+        picks = rng.integers(0, edges, size=max(1, edges // 10))
+        values[picks] = rng.choice([0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324], size=picks.size)
+        vectors[picks, 0] = -0.0
+    groups = owner_groups(owner, robots)
+    assert (groups is None) == (edges < GROUPED_SUM_EDGES)
+    same = lambda a, b: a.shape == b.shape and a.tobytes() == b.tobytes()  # noqa: E731
+    with np.errstate(invalid="ignore"):  # inf * 0
+        assert same(segment_sum(owner, values, robots, groups), np.bincount(owner, weights=values, minlength=robots))
+        assert same(segment_sum(owner, vectors, robots, groups), segment_sum(owner, vectors, robots))
+        assert same(segment_sum_scaled(owner, values, vectors, robots, groups),
+                    segment_sum_scaled(owner, values, vectors, robots))
+    if edges >= GROUPED_SUM_EDGES and robots > 1 and owner[0] != owner[-1]:
+        assert owner_groups(owner[::-1].copy(), robots) is None
+        assert owner_groups(owner, int(owner[-1])) is None
+
+
+def test_views_keep_their_link_groups_and_views_with_other_links_make_their_own():
+    from agent.views import LocalViews, replaced
+
+    owner = np.repeat(np.arange(100), 8)
+    views = LocalViews(position=np.zeros((100, 2)), link_owner=owner, link_position=np.zeros((800, 2)))
+    groups = views.link_groups()
+    assert groups is not None and views.link_groups() is groups
+    assert replaced(views, position=np.ones((100, 2))).link_groups() is groups
+    fewer = replaced(views, link_owner=owner[:600], link_position=np.zeros((600, 2)))
+    assert fewer.link_groups() is not groups and fewer.link_groups().starts[-1] == 600

@@ -17,7 +17,8 @@ import math
 
 import numpy as np
 
-from agent.views import divide_rows, dot_rows, norm_rows, segment_sum, segment_sum_scaled, take_rows, where_rows
+from agent.views import (OwnerGroups, divide_rows, dot_rows, norm_rows, segment_sum, segment_sum_scaled, take_rows,
+                         where_rows)
 
 #: The common direction a target inside an obstacle leaves it by (unit; any fixed direction
 #: off the scene axes would do).
@@ -102,9 +103,11 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
     return where_rows(blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1), direction)
 
 
-def weighted_centroid(owner: np.ndarray, weight: np.ndarray, points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def weighted_centroid(owner: np.ndarray, weight: np.ndarray, points: np.ndarray, n: int,
+                      groups: OwnerGroups | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(centroid (N, 2), total weight (N,)) of each robot's ``points`` (E, 2) weighted by
-    ``weight`` (E,); the centroid is 0 for a robot with no weight."""
-    total = segment_sum(owner, weight, n)
-    moment = segment_sum_scaled(owner, weight, points, n)
+    ``weight`` (E,); the centroid is 0 for a robot with no weight. ``groups``: ``owner``'s
+    (``agent.views.owner_groups``), for faster sums."""
+    total = segment_sum(owner, weight, n, groups)
+    moment = segment_sum_scaled(owner, weight, points, n, groups)
     return divide_rows(moment, np.maximum(total, 1e-300)), total

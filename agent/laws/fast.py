@@ -147,7 +147,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     minimiser = model_minimiser(links, descent, log_scale, bracket, inputs.comm_range, inputs.k, lookahead)
     direction = descent
     if views.obstacle_owner.size:
-        centroid, weight = weighted_centroid(views.link_owner, weights, views.link_position, n)
+        centroid, weight = weighted_centroid(views.link_owner, weights, views.link_position, n, links.link_groups())
         inflated = views.obstacle_radius + inputs.obstacle_clearance + DETOUR_BUFFER_M
         target = leave_obstacles(centroid, views.obstacle_owner, views.obstacle_center, inflated)
         heading = detour(views.position, target, views.obstacle_owner, views.obstacle_center, inflated)
