@@ -411,16 +411,17 @@ def _search(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, wante
 
 def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarray, desired: np.ndarray,
                     sets: Constraints, motion: Motion, best: np.ndarray, best_progress: np.ndarray,
-                    target_progress: np.ndarray, plain_feasible: np.ndarray, plain_moved: np.ndarray) -> np.ndarray:
+                    target_progress: np.ndarray, plain_feasible: np.ndarray, plain_moved: np.ndarray,
+                    desired_unit: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Liveness candidates (module docstring) for robots whose plain search stopped short,
     all searched in one batch; returns the best command of each. ``plain_feasible`` (N,),
     ``plain_moved`` (N, 2) [m/s]: the plain search's result (before the brake replaced an
     infeasible one), which is what a robot that is not blocked gets for every turn (its turns
-    are its desired command), so only the blocked robots' turns are searched."""
+    are its desired command), so only the blocked robots' turns are searched.
+    ``desired_unit``: ``unit(desired)`` when the caller has it already."""
     n = position.shape[0]
     h = motion.tick_s
-    length = _norm(desired)
-    _, direction = unit(desired)
+    length, direction = unit(desired) if desired_unit is None else desired_unit
     reach = braking_travel(length, motion.max_accel, h)
     blocked = best_progress < BLOCKED_FRACTION * target_progress
     # Projected with the acceleration disk |x - (q + v h)| <= a h^2 among the sets, so a robot
@@ -490,7 +491,7 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h))
     feasible, s = segment_fraction(position, start, target, sets, h, a)
     plain = start + scale_rows(s, target - start)
-    _, direction = unit(desired)
+    length, direction = unit(desired)
     progress = dot_rows(plain, direction)
     best_progress = np.where(feasible, progress, dot_rows(start, direction))
     best = where_rows(feasible, plain, start)
@@ -502,7 +503,7 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
                                       subset(sets, short) if liveness_sets is None else liveness_sets(short), motion,
                                       take_rows(best, short),
                                       take_rows(best_progress, short), target_progress, take_rows(feasible, short),
-                                      take_rows(plain, short))
+                                      take_rows(plain, short), (take_rows(length, short), take_rows(direction, short)))
     ok = inside(position, best, sets, h, a) & ~sets.hold
     ok &= ~((dot_rows(best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
     if math.isfinite(a):

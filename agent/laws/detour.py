@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 
-from agent.views import (OwnerGroups, divide_rows, dot_rows, norm_rows, segment_sum, segment_sum_scaled, take_rows,
-                         where_rows)
+from agent.views import (OwnerGroups, divide_rows, dot_rows, norm_rows, put_rows, segment_sum, segment_sum_scaled,
+                         take_rows, where_rows)
 
 #: The common direction a target inside an obstacle leaves it by (unit; any fixed direction
 #: off the scene axes would do).
@@ -94,13 +94,16 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
         if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
             break
         lo, hi = new_lo, new_hi
-    blocked = (lo < 0) & (hi > 0) & (distance > 0)
-    if not blocked.any():
+    blocked = ((lo < 0) & (hi > 0) & (distance > 0)).nonzero()[0]
+    if not blocked.size:
         return direction
+    # the turned heading of the blocked robots alone (elementwise: the values of all robots' rows)
+    lo, hi = take_rows(lo, blocked), take_rows(hi, blocked)
     left = hi < -lo - TIE_RAD  # turning left is clearly shorter
     turn = np.where(left, hi + DETOUR_PAD_RAD, lo - DETOUR_PAD_RAD)
-    angle = heading + turn
-    return where_rows(blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1), direction)
+    angle = take_rows(heading, blocked) + turn
+    put_rows(direction, blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1))
+    return direction
 
 
 def weighted_centroid(owner: np.ndarray, weight: np.ndarray, points: np.ndarray, n: int,
