@@ -121,3 +121,64 @@ def test_an_entry_point_that_is_not_a_law_is_refused(monkeypatch):
         law_named("broken")
     with pytest.raises(InputError, match="control law 'missing'.*cannot be loaded"):
         law_named("missing")
+
+
+def _detour_before(position, target, owner, centre, radius):
+    """agent.laws.detour.detour as it was before the blocked robots' headings were turned
+    alone (2026-12-16): the reference of the property test below."""
+    from agent.laws import detour as d
+    from agent.views import divide_rows, norm_rows, take_rows, where_rows
+
+    n = position.shape[0]
+    offset = target - position
+    distance = norm_rows(offset)
+    heading = np.arctan2(offset[:, 1], offset[:, 0])
+    direction = where_rows(distance > 0, divide_rows(offset, np.maximum(distance, 1e-300)), 0.0)
+    if owner.size == 0:
+        return direction
+    towards = centre - take_rows(position, owner)
+    far = norm_rows(towards)
+    half = np.arcsin(np.clip(radius / np.maximum(far, 1e-300), 0.0, 1.0))
+    middle = np.angle(np.exp(1j * (np.arctan2(towards[:, 1], towards[:, 0]) - take_rows(heading, owner))))
+    low, high = middle - half, middle + half
+    front = (far - radius < take_rows(distance, owner)) & (np.abs(middle) < 0.5 * np.pi + half)
+    lo, hi = np.zeros(n), np.zeros(n)
+    for _ in range(d.MERGE_ROUNDS):
+        touching = front & (low <= hi[owner]) & (high >= lo[owner])
+        new_lo = np.minimum(lo, d._segment_min(owner[touching], low[touching], n, 0.0))
+        new_hi = np.maximum(hi, d._segment_max(owner[touching], high[touching], n, 0.0))
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            break
+        lo, hi = new_lo, new_hi
+    blocked = (lo < 0) & (hi > 0) & (distance > 0)
+    if not blocked.any():
+        return direction
+    left = hi < -lo - d.TIE_RAD
+    turn = np.where(left, hi + d.DETOUR_PAD_RAD, lo - d.DETOUR_PAD_RAD)
+    angle = heading + turn
+    return where_rows(blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1), direction)
+
+
+def test_detour_turns_the_blocked_robots_exactly_as_before():
+    """agent.laws.detour.detour, which turns the blocked robots' headings alone, gives every
+    robot the very direction of the version that turned all and selected (random scenes with
+    obstacles between robots and their targets)."""
+    from agent.laws.detour import detour
+
+    rng = np.random.default_rng(14)
+    blocked_seen = 0
+    for _ in range(200):
+        n, m = int(rng.integers(1, 60)), int(rng.integers(0, 12))
+        position = rng.uniform(0, 10, size=(n, 2))
+        target = rng.uniform(0, 10, size=(n, 2))
+        at_target = rng.random(n) < 0.05
+        target[at_target] = position[at_target]  # no direction at all
+        owner = np.sort(rng.integers(0, n, size=m))
+        centre = 0.5 * (position[owner] + target[owner]) + rng.normal(scale=0.3, size=(m, 2))
+        radius = rng.uniform(0.1, 1.0, size=m)
+        got = detour(position, target, owner, centre, radius)
+        expected = _detour_before(position, target, owner, centre, radius)
+        assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
+        straight = _detour_before(position, target, owner[:0], centre[:0], radius[:0])
+        blocked_seen += int(np.any(got != straight, axis=1).sum())
+    assert blocked_seen > 50  # the scenes do turn robots
