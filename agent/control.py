@@ -223,12 +223,13 @@ def braking_travel(speed: np.ndarray, max_accel: float, tick_s: float) -> np.nda
     return excess * excess / (2.0 * max_accel)
 
 
-def brake(velocity: np.ndarray, max_accel: float, tick_s: float) -> np.ndarray:
+def brake(velocity: np.ndarray, max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> np.ndarray:
     """The hardest braking command from ``velocity`` (N, 2) [m/s]: its speed lowered by
-    a h, direction kept, zero once below (zero without an acceleration limit)."""
+    a h, direction kept, zero once below (zero without an acceleration limit). ``speed``:
+    |velocity| (N,) [m/s] when the caller has it already."""
     if not math.isfinite(max_accel):
         return np.zeros_like(velocity)
-    speed = norm_rows(velocity)
+    speed = norm_rows(velocity) if speed is None else speed
     factor = np.maximum(1.0 - max_accel * tick_s / np.where(speed > 0, speed, 1.0), 0.0)
     return scale_rows(np.where(speed > 0, factor, 0.0), velocity)
 

@@ -385,13 +385,14 @@ def _cap_length(vectors: np.ndarray, length: np.ndarray) -> np.ndarray:
     return scale_rows(np.where(size > length, length / np.maximum(size, 1e-300), 1.0), vectors)
 
 
-def limit_turn(velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
+def limit_turn(velocity: np.ndarray, command: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
     """``command`` (N, 2) [m/s], slowed to at most TURN_SPEED where it points more than 90
     degrees away from ``velocity`` (N, 2), the command of the step in progress, while that is
     faster: a robot turns round by slowing down first, never by reversing at speed. Inside
     the acceleration disk whenever ``command`` is (a reversal needs |v| <= a h, so zero is in
-    the disk), and every command between the brake and the result keeps to the same rule."""
-    reverse = (dot_rows(command, velocity) < 0) & (_norm(velocity) > TURN_SPEED)
+    the disk), and every command between the brake and the result keeps to the same rule.
+    ``speed``: |velocity| (N,) [m/s] when the caller has it already."""
+    reverse = (dot_rows(command, velocity) < 0) & ((_norm(velocity) if speed is None else speed) > TURN_SPEED)
     turning = reverse.nonzero()[0]
     if not turning.size:
         return command
@@ -487,8 +488,9 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
     those robots for their candidates (default: theirs of ``sets``), when ``sets`` leaves out
     constraints that bind no command within the acceleration disk."""
     h, a = motion.tick_s, motion.max_accel
-    start = brake(velocity, a, h)
-    target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h))
+    speed = _norm(velocity)
+    start = brake(velocity, a, h, speed)
+    target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h), speed)
     feasible, s = segment_fraction(position, start, target, sets, h, a)
     plain = start + scale_rows(s, target - start)
     length, direction = unit(desired)
@@ -505,7 +507,7 @@ def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.nda
                                       take_rows(best_progress, short), target_progress, take_rows(feasible, short),
                                       take_rows(plain, short), (take_rows(length, short), take_rows(direction, short)))
     ok = inside(position, best, sets, h, a) & ~sets.hold
-    ok &= ~((dot_rows(best, velocity) < 0) & (_norm(velocity) > TURN_SPEED) & (_norm(best) > TURN_SPEED))
+    ok &= ~((dot_rows(best, velocity) < 0) & (speed > TURN_SPEED) & (_norm(best) > TURN_SPEED))
     if math.isfinite(a):
         ok &= _norm(best - velocity) <= a * h * (1 + 1e-9) + 1e-12
     return where_rows(ok, best, start)

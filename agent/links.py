@@ -148,7 +148,9 @@ def pair_table(positions: np.ndarray, comm_range: float) -> PairTable:
     skin = TABLE_SKIN_FRACTION * comm_range
     robot_count = positions.shape[0]
     keys = np.sort(_pair_keys(pairs_within(positions, comm_range + skin), robot_count))
-    pairs = np.stack([keys // robot_count, keys % robot_count], axis=1).astype(np.intp)
+    pairs = np.empty((keys.shape[0], 2), dtype=np.intp)  # (keys // N, keys % N): keys >= 0
+    np.floor_divide(keys, robot_count, out=pairs[:, 0])
+    np.subtract(keys, pairs[:, 0] * robot_count, out=pairs[:, 1])
     return PairTable(pairs=pairs, keys=keys, anchor=positions.copy(), radius=comm_range + skin, skin=skin)
 
 

@@ -140,8 +140,16 @@ def owner_groups(owner: np.ndarray, robot_count: int) -> OwnerGroups | None:
         except ImportError:  # pragma: no cover - scipy is a simulator dependency
             return None
         _csr_matvec = csr_matvec
-    starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64)
-    return OwnerGroups(starts=starts, columns=np.arange(owner.shape[0], dtype=np.int64), ones=np.ones(owner.shape[0]))
+    global _COLUMNS, _ONES
+    edges = owner.shape[0]
+    if _COLUMNS.shape[0] < edges:  # kept from call to call (read only), grown as needed
+        _COLUMNS, _ONES = np.arange(2 * edges, dtype=np.int64), np.ones(2 * edges)
+        _COLUMNS.flags.writeable = _ONES.flags.writeable = False
+    starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64, copy=False)
+    return OwnerGroups(starts=starts, columns=_COLUMNS[:edges], ones=_ONES[:edges])
+
+
+_COLUMNS, _ONES = np.zeros(0, dtype=np.int64), np.zeros(0)
 
 
 def replaced(obj, **changes):  # noqa: ANN001, ANN201 - any dataclass instance

@@ -397,8 +397,10 @@ def perceived_obstacles(
     across = position[:, 0, None] - centers[None, :, 0]
     along = position[:, 1, None] - centers[None, :, 1]
     distance = np.sqrt(across * across + along * along) - radii[None, :]  # (N, M), as np.linalg.norm
-    owner, obstacle = np.nonzero(distance < sensing_range)
-    return owner, obstacle
+    # np.nonzero(distance < sensing_range), row by row, from the flat indices
+    flat = (distance < sensing_range).ravel().nonzero()[0]
+    owner = flat // radii.shape[0]
+    return owner, flat - owner * radii.shape[0]
 
 
 def with_velocities(state: WorldState) -> WorldState:
