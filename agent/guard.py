@@ -564,7 +564,8 @@ def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
     def pick(values: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
         return None if values is None else take_rows(values, rows)
 
-    link, link_owner = rows_of(views.link_owner)
+    groups = views.link_groups(compute=False)  # the law's, when it computed them
+    link, link_owner = rows_of(views.link_owner) if groups is None else groups.rows_of(robots)
     obstacle, obstacle_owner = rows_of(views.obstacle_owner)
     body, body_owner = rows_of(views.body_owner)
     return LocalViews(

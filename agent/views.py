@@ -88,12 +88,14 @@ class LocalViews:
             return np.ones(self.link_owner.shape[0], dtype=bool)
         return self.link_confirmed
 
-    def link_groups(self) -> OwnerGroups | None:
+    def link_groups(self, compute: bool = True) -> OwnerGroups | None:
         """``owner_groups(link_owner, robot_count)``, computed once per views (kept with the
         ``link_owner`` array it was computed for, so views made from these by ``replaced``
-        with other links compute their own)."""
+        with other links compute their own). ``compute`` False: None unless computed already."""
         cached = self.__dict__.get("_link_groups")
         if cached is None or cached[0] is not self.link_owner or cached[1] != self.robot_count:
+            if not compute:
+                return None
             cached = (self.link_owner, self.robot_count, owner_groups(self.link_owner, self.robot_count))
             self.__dict__["_link_groups"] = cached
         return cached[2]
@@ -116,6 +118,17 @@ class OwnerGroups:
     starts: np.ndarray
     columns: np.ndarray
     ones: np.ndarray
+
+    def rows_of(self, robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For sorted distinct ``robots`` (K,): the rows of their edges in order and each
+        row's robot numbered 0..K-1 as in ``robots`` (what a renumbering of the owners and
+        a nonzero over every edge give)."""
+        first = take_rows(self.starts, robots)
+        count = take_rows(self.starts, robots + 1) - first
+        before = np.cumsum(count) - count  # edges of the robots before each
+        total = int(before[-1] + count[-1]) if robots.shape[0] else 0
+        rows = np.repeat(first - before, count) + np.arange(total)
+        return rows, np.repeat(np.arange(robots.shape[0]), count)
 
     def sum(self, values: np.ndarray) -> np.ndarray:
         result = np.zeros(self.starts.shape[0] - 1)

@@ -208,3 +208,20 @@ def test_views_keep_their_link_groups_and_views_with_other_links_make_their_own(
     assert replaced(views, position=np.ones((100, 2))).link_groups() is groups
     fewer = replaced(views, link_owner=owner[:600], link_position=np.zeros((600, 2)))
     assert fewer.link_groups() is not groups and fewer.link_groups().starts[-1] == 600
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 80))
+def test_rows_of_robots_from_groups_are_the_renumbered_nonzero(seed, robots):
+    """OwnerGroups.rows_of: the edge rows of some robots, and their owners renumbered, as a
+    renumbering of every owner and a nonzero over all edges give them."""
+    from agent.views import GROUPED_SUM_EDGES, owner_groups
+
+    rng = np.random.default_rng(seed)
+    owner = np.sort(rng.integers(0, robots, size=GROUPED_SUM_EDGES + int(rng.integers(0, 500))))
+    chosen = np.flatnonzero(rng.random(robots) < 0.3)
+    rows, renumbered = owner_groups(owner, robots).rows_of(chosen)
+    number = np.full(robots, -1, dtype=np.intp)
+    number[chosen] = np.arange(chosen.size)
+    expected = (number[owner] >= 0).nonzero()[0]
+    assert rows.dtype == expected.dtype and np.array_equal(rows, expected)
+    assert renumbered.dtype == np.intp and np.array_equal(renumbered, number[owner][expected])

@@ -137,6 +137,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     if inputs.contact_distance > 0:
         return _body_velocity(views, inputs)
     n = views.robot_count
+    views.link_groups()  # kept with the views: the copies below and the guard use them too
     links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
