@@ -69,9 +69,10 @@ def potential_terms(views: LocalViews, comm_range: float, k: float) -> Potential
     n = views.robot_count
     link_offset = take_rows(views.position, views.link_owner) - views.link_position
     link_distance_sq = squared_norm_rows(link_offset)
-    gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n)
+    groups = views.link_groups()
+    gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n, groups)
     beta = np.maximum(0.5 * (comm_range**2 - link_distance_sq), SMALLEST_CONSTRAINT)
-    log_g = segment_sum(views.link_owner, np.log(beta), n)
+    log_g = segment_sum(views.link_owner, np.log(beta), n, groups)
     if views.obstacle_owner.size:
         obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
         obstacle_distance_sq = squared_norm_rows(obstacle_offset)
@@ -147,7 +148,7 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     n = views.robot_count
     pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
-    pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n)
+    pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n, views.link_groups())
     if views.obstacle_owner.size:
         pull = pull - segment_sum(views.obstacle_owner, scale_rows(delta_over_g, terms.obstacle_offset), n)
     if of_log:
@@ -222,12 +223,13 @@ def braking_travel(speed: np.ndarray, max_accel: float, tick_s: float) -> np.nda
     return excess * excess / (2.0 * max_accel)
 
 
-def brake(velocity: np.ndarray, max_accel: float, tick_s: float) -> np.ndarray:
+def brake(velocity: np.ndarray, max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> np.ndarray:
     """The hardest braking command from ``velocity`` (N, 2) [m/s]: its speed lowered by
-    a h, direction kept, zero once below (zero without an acceleration limit)."""
+    a h, direction kept, zero once below (zero without an acceleration limit). ``speed``:
+    |velocity| (N,) [m/s] when the caller has it already."""
     if not math.isfinite(max_accel):
         return np.zeros_like(velocity)
-    speed = norm_rows(velocity)
+    speed = norm_rows(velocity) if speed is None else speed
     factor = np.maximum(1.0 - max_accel * tick_s / np.where(speed > 0, speed, 1.0), 0.0)
     return scale_rows(np.where(speed > 0, factor, 0.0), velocity)
 

@@ -20,11 +20,11 @@ KD-tree query every tick; ``update_pairs`` is the same rule with a fresh query.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from agent.views import norm_rows, take_rows
+from agent.views import norm_rows, replaced, take_rows
 
 # Below this many robots, pairs come from a dense distance matrix; above it, from a KD-tree.
 # Agents see few robots and so never load scipy (about 35 MB of resident memory).
@@ -147,7 +147,9 @@ def pair_table(positions: np.ndarray, comm_range: float) -> PairTable:
     skin = TABLE_SKIN_FRACTION * comm_range
     robot_count = positions.shape[0]
     keys = np.sort(_pair_keys(pairs_within(positions, comm_range + skin), robot_count))
-    pairs = np.stack([keys // robot_count, keys % robot_count], axis=1).astype(np.intp)
+    pairs = np.empty((keys.shape[0], 2), dtype=np.intp)  # (keys // N, keys % N): keys >= 0
+    np.floor_divide(keys, robot_count, out=pairs[:, 0])
+    np.subtract(keys, pairs[:, 0] * robot_count, out=pairs[:, 1])
     return PairTable(pairs=pairs, keys=keys, anchor=positions.copy(), radius=comm_range + skin, skin=skin)
 
 
@@ -199,11 +201,15 @@ def update_links(
         new_rows = new_rows[gap < limit]
     broken = pairs[:0] if all_kept else take_rows(pairs, (~kept_mask).nonzero()[0])
     if new_rows.size == 0 and broken.shape[0] == 0:
-        return LinkUpdate(pairs, broken, table.pairs[:0], replace(table, links=pairs, link_rows=rows))
-    # both sorted and disjoint: insert the new rows (np.sort of the two, without sorting)
-    link_rows = np.insert(kept_rows, np.searchsorted(kept_rows, new_rows), new_rows) if new_rows.size else kept_rows
+        return LinkUpdate(pairs, broken, table.pairs[:0], replaced(table, links=pairs, link_rows=rows))
+    # both sorted and disjoint: their union in order is the rows marked in ``linked``
+    if new_rows.size:
+        linked[new_rows] = True
+        link_rows = linked.nonzero()[0]
+    else:
+        link_rows = kept_rows
     links = take_rows(table.pairs, link_rows)
-    return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replace(table, links=links, link_rows=link_rows))
+    return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replaced(table, links=links, link_rows=link_rows))
 
 
 def next_link_set(

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Protocol
 
 import numpy as np
@@ -88,6 +88,109 @@ class LocalViews:
             return np.ones(self.link_owner.shape[0], dtype=bool)
         return self.link_confirmed
 
+    def link_groups(self, compute: bool = True) -> OwnerGroups | None:
+        """``owner_groups(link_owner, robot_count)``, computed once per views (kept with the
+        ``link_owner`` array it was computed for, so views made from these by ``replaced``
+        with other links compute their own). ``compute`` False: None unless computed already."""
+        cached = self.__dict__.get("_link_groups")
+        if cached is None or cached[0] is not self.link_owner or cached[1] != self.robot_count:
+            if not compute:
+                return None
+            cached = (self.link_owner, self.robot_count, owner_groups(self.link_owner, self.robot_count))
+            self.__dict__["_link_groups"] = cached
+        return cached[2]
+
+
+#: From this many edges, per-robot sums over edges sorted by owner run as scipy's compiled
+#: CSR matrix-vector product (``OwnerGroups``); below it (an agent: one robot and its
+#: neighbours, which never loads scipy) and for unsorted owners, ``np.bincount``.
+GROUPED_SUM_EDGES = 512
+
+
+@dataclass(frozen=True)
+class OwnerGroups:
+    """Edges sorted by owner as the rows of a sparse matrix: robot i's edges are
+    ``starts[i]:starts[i + 1]`` (``starts`` (N + 1,)), ``columns`` (E,) = 0..E-1, ``ones`` (E,).
+    ``sum(values)``: per-robot sums of ``values`` (E,), each row summed from 0.0 in edge order
+    (``csr_matvec``: sum += values[e] * 1.0), the additions ``np.bincount`` makes, in the same
+    order, bit for bit, about three times as fast at the simulator's sizes."""
+
+    starts: np.ndarray
+    columns: np.ndarray
+    ones: np.ndarray
+
+    def rows_of(self, robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For sorted distinct ``robots`` (K,): the rows of their edges in order and each
+        row's robot numbered 0..K-1 as in ``robots`` (what a renumbering of the owners and
+        a nonzero over every edge give)."""
+        first = take_rows(self.starts, robots)
+        count = take_rows(self.starts, robots + 1) - first
+        before = np.cumsum(count) - count  # edges of the robots before each
+        total = int(before[-1] + count[-1]) if robots.shape[0] else 0
+        rows = np.repeat(first - before, count) + np.arange(total)
+        return rows, np.repeat(np.arange(robots.shape[0]), count)
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        result = np.zeros(self.starts.shape[0] - 1)
+        _csr_matvec(result.shape[0], self.columns.shape[0], self.starts, self.columns,
+                    np.ascontiguousarray(values, dtype=np.float64), self.ones, result)
+        return result
+
+
+_csr_matvec = None
+
+
+def owner_groups(owner: np.ndarray, robot_count: int) -> OwnerGroups | None:
+    """``OwnerGroups`` of ``owner`` (E,) when it has at least GROUPED_SUM_EDGES edges, is
+    sorted and in 0..robot_count-1 (and scipy is there); else None (``np.bincount``)."""
+    global _csr_matvec
+    if owner.shape[0] < GROUPED_SUM_EDGES or owner[0] < 0 or owner[-1] >= robot_count \
+            or not bool((owner[1:] >= owner[:-1]).all()):
+        return None
+    if _csr_matvec is None:
+        try:
+            from scipy.sparse._sparsetools import csr_matvec  # the loop behind csr_array @ vector
+        except ImportError:  # pragma: no cover - scipy is a simulator dependency
+            return None
+        _csr_matvec = csr_matvec
+    global _COLUMNS, _ONES
+    edges = owner.shape[0]
+    if _COLUMNS.shape[0] < edges:  # kept from call to call (read only), grown as needed
+        _COLUMNS, _ONES = np.arange(2 * edges, dtype=np.int64), np.ones(2 * edges)
+        _COLUMNS.flags.writeable = _ONES.flags.writeable = False
+    starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64, copy=False)
+    return OwnerGroups(starts=starts, columns=_COLUMNS[:edges], ones=_ONES[:edges])
+
+
+_COLUMNS, _ONES = np.zeros(0, dtype=np.int64), np.zeros(0)
+
+
+def replaced(obj, **changes):  # noqa: ANN001, ANN201 - any dataclass instance
+    """``dataclasses.replace(obj, **changes)``: a new instance with those fields changed.
+    For a dataclass whose fields are all ``__init__`` fields and that has no
+    ``__post_init__`` (the views, the simulator's state), the other fields are copied over
+    without running ``__init__`` again (a replace of a 20-field state costs ~5 us, this
+    ~1 us); any other object goes through ``dataclasses.replace``."""
+    names = _plain_fields(type(obj))
+    if names is None or not names.issuperset(changes):
+        return replace(obj, **changes)
+    new = object.__new__(type(obj))
+    new.__dict__.update(obj.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
+_PLAIN_FIELDS: dict[type, frozenset[str] | None] = {}
+
+
+def _plain_fields(cls: type) -> frozenset[str] | None:
+    """The field names of a dataclass ``replaced`` may copy directly, else None."""
+    if cls not in _PLAIN_FIELDS:
+        plain = hasattr(cls, "__dataclass_fields__") and not hasattr(cls, "__post_init__") \
+            and not hasattr(cls, "__slots__") and all(f.init for f in fields(cls))
+        _PLAIN_FIELDS[cls] = frozenset(f.name for f in fields(cls)) if plain else None
+    return _PLAIN_FIELDS[cls]
+
 
 # Row-wise helpers for (E,) and (E, 2) edge arrays. Each gives exactly the values of the plain
 # numpy expression in its docstring (the same floating-point operations in the same order);
@@ -108,6 +211,17 @@ def where_rows(mask: np.ndarray, chosen: np.ndarray | float, other: np.ndarray |
         # one 16-byte item per row: a plain 1-D select
         return np.where(mask, first, second).view(np.float64).reshape(-1, 2)
     return np.where(np.asarray(mask)[:, None], chosen, other)
+
+
+def put_rows(target: np.ndarray, index: np.ndarray, rows: np.ndarray) -> None:
+    """``target[index] = rows`` in place, for an integer ``index`` (K,) into the rows of
+    ``target`` (E,) or (E, 2) and ``rows`` (K,) or (K, 2) (a C-contiguous float (E, 2) pair
+    of arrays is written as 16-byte items: 2-D fancy assignment costs about five times as much)."""
+    first, second = _as_items(target), _as_items(rows)
+    if isinstance(first, np.ndarray) and isinstance(second, np.ndarray):
+        first[index] = second
+    else:
+        target[index] = rows
 
 
 def _as_items(rows: np.ndarray | float) -> np.ndarray | complex | None:
@@ -160,23 +274,35 @@ def norm_rows(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1])
 
 
-def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int) -> np.ndarray:
-    """Sum per-edge ``values`` (E,) or (E, d) into per-robot totals (N,) or (N, d)."""
+def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int,
+                groups: OwnerGroups | None = None) -> np.ndarray:
+    """Sum per-edge ``values`` (E,) or (E, d) into per-robot totals (N,) or (N, d)
+    (``np.bincount``; ``groups``: ``owner_groups(owner, robot_count)``, the same sums faster)."""
+    add = _adder(owner, robot_count, groups)
     if values.ndim == 1:
-        return np.bincount(owner, weights=values, minlength=robot_count)
+        return add(values)
     result = np.empty((robot_count, values.shape[1]))
     for c in range(values.shape[1]):
-        result[:, c] = np.bincount(owner, weights=values[:, c], minlength=robot_count)
+        result[:, c] = add(values[:, c])
     return result
 
 
-def segment_sum_scaled(owner: np.ndarray, factor: np.ndarray, vectors: np.ndarray, robot_count: int) -> np.ndarray:
+def segment_sum_scaled(owner: np.ndarray, factor: np.ndarray, vectors: np.ndarray, robot_count: int,
+                       groups: OwnerGroups | None = None) -> np.ndarray:
     """``segment_sum(owner, factor[:, None] * vectors, robot_count)`` for (E, 2) ``vectors``
     and (E,) ``factor``, without the (E, 2) product: (N, 2) per-robot totals."""
+    add = _adder(owner, robot_count, groups)
     result = np.empty((robot_count, 2))
-    result[:, 0] = np.bincount(owner, weights=factor * vectors[:, 0], minlength=robot_count)
-    result[:, 1] = np.bincount(owner, weights=factor * vectors[:, 1], minlength=robot_count)
+    result[:, 0] = add(factor * vectors[:, 0])
+    result[:, 1] = add(factor * vectors[:, 1])
     return result
+
+
+def _adder(owner: np.ndarray, robot_count: int, groups: OwnerGroups | None):  # noqa: ANN202
+    """values (E,) -> per-robot sums (N,): ``groups.sum`` or ``np.bincount``."""
+    if groups is not None:
+        return groups.sum
+    return lambda values: np.bincount(owner, weights=values, minlength=robot_count)
 
 
 def segment_min(owner: np.ndarray, values: np.ndarray, robot_count: int, initial: float) -> np.ndarray:

@@ -117,3 +117,111 @@ def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
     if rows:
         assert same(take_rows(first, index), first[index])
         assert same(take_rows(factor, index), factor[index])
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(0, 300), st.integers(0, 40))
+def test_put_rows_writes_exactly_what_fancy_assignment_writes(seed, rows, count):
+    """agent.views.put_rows(target, index, values) is ``target[index] = values``, also for
+    repeated indices (the last write wins) and for arrays it cannot view as 16-byte items."""
+    from agent.views import put_rows
+
+    rng = np.random.default_rng(seed)
+    target = rng.normal(size=(rows, 2))
+    target[rng.random(rows) < 0.1] = -0.0
+    index = rng.integers(0, rows, size=count) if rows else np.zeros(0, dtype=np.intp)
+    values = rng.normal(size=(index.shape[0], 2))
+    for first, second in ((target.copy(), target.copy()), (target[:, ::-1].copy(order="F"), target[:, ::-1].copy(order="F"))):
+        put_rows(first, index, values)
+        second[index] = values
+        assert first.tobytes() == second.tobytes()
+    flat, plain = target[:, 0].copy(), target[:, 0].copy()
+    put_rows(flat, index, values[:, 1])
+    plain[index] = values[:, 1]
+    assert flat.tobytes() == plain.tobytes()
+
+
+def test_replaced_is_dataclasses_replace():
+    """agent.views.replaced: the same new instance as dataclasses.replace, the original
+    unchanged; unknown fields and dataclasses with __post_init__ go through replace."""
+    from dataclasses import dataclass, replace
+
+    from agent.views import LocalViews, replaced
+
+    views = single_robot_views(np.array([1.0, 2.0]), np.array([[3.0, 4.0]]), velocity=np.array([0.5, 0.0]))
+    moved = replaced(views, position=np.array([[0.0, 0.0]]))
+    assert type(moved) is LocalViews
+    assert moved.position.tolist() == [[0.0, 0.0]] and views.position.tolist() == [[1.0, 2.0]]
+    assert moved.link_position is views.link_position and moved.velocity is views.velocity
+    assert repr(moved) == repr(replace(views, position=np.array([[0.0, 0.0]])))
+    with pytest.raises(TypeError):
+        replaced(views, nonsense=1)
+
+    @dataclass(frozen=True)
+    class Checked:
+        value: int
+
+        def __post_init__(self) -> None:
+            if self.value < 0:
+                raise ValueError("negative")
+
+    assert replaced(Checked(1), value=2) == Checked(2)
+    with pytest.raises(ValueError):
+        replaced(Checked(1), value=-1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.integers(0, 3000), st.booleans())
+def test_grouped_sums_are_bincount_bit_for_bit(seed, robots, edges, special):
+    """agent.views.owner_groups: per-robot sums over owner-sorted edges by scipy's CSR product
+    are np.bincount's, bit for bit (signed zeros, infinities and NaN included); unsorted or
+    out-of-range owners and small edge sets get no groups (bincount)."""
+    from agent.views import GROUPED_SUM_EDGES, owner_groups, segment_sum, segment_sum_scaled
+
+    rng = np.random.default_rng(seed)
+    owner = np.sort(rng.integers(0, robots, size=edges))
+    values = rng.normal(size=edges) * 10.0 ** rng.integers(-300, 300, size=edges)
+    vectors = rng.normal(size=(edges, 2))
+    if special and edges:
+        picks = rng.integers(0, edges, size=max(1, edges // 10))
+        values[picks] = rng.choice([0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324], size=picks.size)
+        vectors[picks, 0] = -0.0
+    groups = owner_groups(owner, robots)
+    assert (groups is None) == (edges < GROUPED_SUM_EDGES)
+    same = lambda a, b: a.shape == b.shape and a.tobytes() == b.tobytes()  # noqa: E731
+    with np.errstate(invalid="ignore"):  # inf * 0
+        assert same(segment_sum(owner, values, robots, groups), np.bincount(owner, weights=values, minlength=robots))
+        assert same(segment_sum(owner, vectors, robots, groups), segment_sum(owner, vectors, robots))
+        assert same(segment_sum_scaled(owner, values, vectors, robots, groups),
+                    segment_sum_scaled(owner, values, vectors, robots))
+    if edges >= GROUPED_SUM_EDGES and robots > 1 and owner[0] != owner[-1]:
+        assert owner_groups(owner[::-1].copy(), robots) is None
+        assert owner_groups(owner, int(owner[-1])) is None
+
+
+def test_views_keep_their_link_groups_and_views_with_other_links_make_their_own():
+    from agent.views import LocalViews, replaced
+
+    owner = np.repeat(np.arange(100), 8)
+    views = LocalViews(position=np.zeros((100, 2)), link_owner=owner, link_position=np.zeros((800, 2)))
+    groups = views.link_groups()
+    assert groups is not None and views.link_groups() is groups
+    assert replaced(views, position=np.ones((100, 2))).link_groups() is groups
+    fewer = replaced(views, link_owner=owner[:600], link_position=np.zeros((600, 2)))
+    assert fewer.link_groups() is not groups and fewer.link_groups().starts[-1] == 600
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 80))
+def test_rows_of_robots_from_groups_are_the_renumbered_nonzero(seed, robots):
+    """OwnerGroups.rows_of: the edge rows of some robots, and their owners renumbered, as a
+    renumbering of every owner and a nonzero over all edges give them."""
+    from agent.views import GROUPED_SUM_EDGES, owner_groups
+
+    rng = np.random.default_rng(seed)
+    owner = np.sort(rng.integers(0, robots, size=GROUPED_SUM_EDGES + int(rng.integers(0, 500))))
+    chosen = np.flatnonzero(rng.random(robots) < 0.3)
+    rows, renumbered = owner_groups(owner, robots).rows_of(chosen)
+    number = np.full(robots, -1, dtype=np.intp)
+    number[chosen] = np.arange(chosen.size)
+    expected = (number[owner] >= 0).nonzero()[0]
+    assert rows.dtype == expected.dtype and np.array_equal(rows, expected)
+    assert renumbered.dtype == np.intp and np.array_equal(renumbered, number[owner][expected])
