@@ -233,19 +233,20 @@ def run_estop(args: argparse.Namespace) -> int:
         print(f"tether estop: cannot open Zenoh session: {error}"
               + (f" ({datagrams_sent} datagrams sent)" if udp is not None else ""), file=sys.stderr)
         return 1
+    def datagrams_note() -> str:
+        return f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
+
     published = [0]  # messages put on the e-stop key so far
     try:
         matched, matched_after_s = _publish_estop(session, key, args, message, udp, send_datagrams, published)
     except zenoh.ZError as error:  # the session failed mid-run (e.g. heavy loss): say what went out
-        also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
         print(f"tether estop: Zenoh session failed after {what} was published {published[0]} times: "
-              f"{error}{also}", file=sys.stderr)
+              f"{error}{datagrams_note()}", file=sys.stderr)
         return 1
     finally:
         if udp is not None:
             udp.close()
-    sent = published[0]
-    also = f"; {datagrams_sent} datagrams to {len(datagram_peers)} robots" if udp is not None else ""
+    sent, also = published[0], datagrams_note()
     if not matched:
         print(f"tether estop: {what} published {sent} times on {key}, but no subscriber "
               f"matched within {args.wait:g} s{also}", file=sys.stderr)

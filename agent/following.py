@@ -60,12 +60,16 @@ class Following:
         the ``peers`` alive or expected and the ``links``."""
         if self.follow_all or not moved:
             return None
-        known = {j: (m.pos, (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
+        known = self._known(tick, states)
         return robots_to_follow(
             position, known, unknown=[j for j in peers if j not in known], links=links,
             followed=self.followed or frozenset(), reach_range_m=self.reach_range_m,
             max_speed_mps=self.max_speed_mps, update_period_s=self.update_period_s,
         )
+
+    def _known(self, tick: int, states: Mapping[str, tuple[Any, float]]) -> dict[str, tuple[Any, float]]:
+        """Robot id -> (last known position [m], its age at ``tick`` [s]) from ``states``."""
+        return {j: (m.pos, (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
 
     def recipients(self, tick: int, moved: bool, position: np.ndarray,
                    states: Mapping[str, tuple[Any, float]], peers: Iterable[str],
@@ -78,7 +82,7 @@ class Following:
                 self._seen_moving[robot] = max(message.epoch, self._seen_moving.get(robot, message.epoch))
         if self.follow_all or not moved:
             return None
-        known = {j: (m.pos, (tick - m.tick) * self.tick_s) for j, (m, _) in states.items()}
+        known = self._known(tick, states)
         everyone = set(peers) | set(known)
         return robots_to_send_to(
             position, known, unknown=[j for j in everyone if j not in known], links=links,

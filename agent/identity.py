@@ -64,11 +64,11 @@ from agent.schema import Section
 SIGNATURE_DOMAIN = b"tether/sig/1\x00"
 """First bytes of everything tether signs (no other protocol's signature can be taken for one)."""
 KEY_PREFIX = "ed25519:"
+"""How a key is written in a key file or roster: this prefix, then standard base64."""
 PAIR_MAC_BYTES = 16
 """Length of a pair MAC (BLAKE2b-128); a signature is 64 bytes."""
 PAIR_KEY_PERSON = b"tether-pair-v1"
 """BLAKE2b personalisation of pair keys (domain separation from every other hash)."""
-"""How a key is written in a key file or roster: this prefix, then standard base64."""
 ROSTER_VERSION = 1
 Role = Literal["robot", "operator"]
 
@@ -248,8 +248,8 @@ class Trust:
     def seal_for(self, robot_id: str, key_expr: str, body: bytes) -> bytes | None:
         """``body`` on ``key_expr`` in an envelope for robot ``robot_id`` only, its pair MAC
         in place of the signature (None if there is no pair key: seal it instead)."""
-        key = self.pair_key(robot_id)
-        if key is None or self.identity is None:
+        key = self.pair_key(robot_id)  # None without an own robot key and a roster
+        if key is None:
             return None
         return msgpack.packb([self.identity.id, body, mac_for_pair(key, key_expr, body)], use_bin_type=True)
 

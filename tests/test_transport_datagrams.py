@@ -187,22 +187,25 @@ def udp_port() -> int:
         return probe.getsockname()[1]
 
 
+def datagram_options(udp: dict[str, int], name: str) -> list[str]:
+    """The transport peer's flags for robot ``name`` of ``udp`` (robot -> UDP port): listen on
+    its port, every other robot's port a datagram peer."""
+    options = ["--datagram-listen", f"127.0.0.1:{udp[name]}"]
+    for other, other_port in udp.items():
+        if other != name:
+            options += ["--datagram-peer", f"127.0.0.1:{other_port}"]
+    return options
+
+
 @pytest.mark.integration
 def test_states_travel_as_datagrams_and_following_filters_them(peers) -> None:
     swarm = new_swarm()
     port = free_port()
     udp = {name: udp_port() for name in ("l", "near", "far")}
 
-    def datagram_options(name: str) -> list[str]:
-        options = ["--datagram-listen", f"127.0.0.1:{udp[name]}"]
-        for other, other_port in udp.items():
-            if other != name:
-                options += ["--datagram-peer", f"127.0.0.1:{other_port}"]
-        return options
-
-    listener = peers(swarm, "l", *listen_on(port), *datagram_options("l"))
-    near = peers(swarm, "near", *connect_to(port), *datagram_options("near"))
-    far = peers(swarm, "far", *connect_to(port), *datagram_options("far"))
+    listener = peers(swarm, "l", *listen_on(port), *datagram_options(udp, "l"))
+    near = peers(swarm, "near", *connect_to(port), *datagram_options(udp, "near"))
+    far = peers(swarm, "far", *connect_to(port), *datagram_options(udp, "far"))
     assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
     assert listener.request(cmd="follow", ids=["near"])["followed"] == ["near"]
     near.request(cmd="publish", count=20, interval_s=0.01, beacon_every=10)
@@ -239,16 +242,9 @@ def test_a_robot_withholds_states_from_robots_it_does_not_send_to_but_never_its_
     port = free_port()
     udp = {name: udp_port() for name in ("l", "near", "far")}
 
-    def datagram_options(name: str) -> list[str]:
-        options = ["--datagram-listen", f"127.0.0.1:{udp[name]}"]
-        for other, other_port in udp.items():
-            if other != name:
-                options += ["--datagram-peer", f"127.0.0.1:{other_port}"]
-        return options
-
-    listener = peers(swarm, "l", *listen_on(port), *datagram_options("l"))
-    near = peers(swarm, "near", *connect_to(port), *datagram_options("near"))
-    far = peers(swarm, "far", *connect_to(port), *datagram_options("far"))
+    listener = peers(swarm, "l", *listen_on(port), *datagram_options(udp, "l"))
+    near = peers(swarm, "near", *connect_to(port), *datagram_options(udp, "near"))
+    far = peers(swarm, "far", *connect_to(port), *datagram_options(udp, "far"))
     assert listener.request(cmd="wait_alive", ids=["near", "far"], timeout_s=10)["ok"]
     near.request(cmd="publish", count=1)  # l accepts it: now l knows near's address
     assert listener.request(cmd="wait_state", id="near", seq=0, timeout_s=5)["ok"]
@@ -275,11 +271,7 @@ def test_signed_robots_send_each_other_pair_macs_once_they_know_each_other(peers
     udp = {name: udp_port() for name in ("r1", "r2", "r3")}
 
     def options(name: str) -> list[str]:
-        found = ["--datagram-listen", f"127.0.0.1:{udp[name]}", "--key", str(fleet.key(name)), "--roster", str(fleet.roster)]
-        for other, other_port in udp.items():
-            if other != name:
-                found += ["--datagram-peer", f"127.0.0.1:{other_port}"]
-        return found
+        return [*datagram_options(udp, name), "--key", str(fleet.key(name)), "--roster", str(fleet.roster)]
 
     r1 = peers(swarm, "r1", *listen_on(port), *options("r1"))
     r2 = peers(swarm, "r2", *connect_to(port), *options("r2"))
@@ -334,10 +326,7 @@ def test_the_fault_layer_delays_beacons_as_it_delays_states(peers, path) -> None
     udp = {name: udp_port() for name in ("l", "near", "far")}
 
     def options(name: str) -> list[str]:
-        if path == "zenoh":
-            return []
-        return ["--datagram-listen", f"127.0.0.1:{udp[name]}",
-                *[a for other, p in udp.items() if other != name for a in ("--datagram-peer", f"127.0.0.1:{p}")]]
+        return [] if path == "zenoh" else datagram_options(udp, name)
 
     delay_s = 0.25
     listener = peers(swarm, "l", *listen_on(port), "--delay", str(delay_s), *options("l"))

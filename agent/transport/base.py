@@ -94,7 +94,8 @@ class TransportStatistics:
     """Liveliness tokens of ids not in the roster, ignored."""
     datagrams: Counter[str] = field(default_factory=Counter)
     """Datagram states (agent.transport.datagrams; empty without them): ``sent``,
-    ``send_failed``, ``received``, ``estop`` (e-stop frames handed to the latch),
+    ``send_failed``, ``withheld`` (states not sent to a peer: ``send_states_to``),
+    ``personal`` (frames with a pair MAC), ``received``, ``estop`` (e-stop frames handed to the latch),
     ``malformed`` (not a frame, or a robot id that is not one), ``other_swarm``, ``own`` (our own frame back), ``not_followed`` (a
     robot we do not follow, not on its beacon tick: not decoded), ``unresolved`` peers."""
 

@@ -345,7 +345,7 @@ class Transport(_LatchQueries, TransportBase):
 
         if self._datagrams is not None:  # a beacon to every peer, a state to those it is sent to
             def personal(robot_id: str) -> bytes | None:  # a pair MAC for a robot we know: no signature to wait for
-                sealed = self.trust.seal_for(robot_id, key, body) if self.trust.secure else None
+                sealed = self.trust.seal_for(robot_id, key, body)
                 return None if sealed is None else encode_frame(self.swarm, message.id, beacon, sealed)
 
             self._datagrams.send(lambda: encode_frame(self.swarm, message.id, beacon, payload()),
