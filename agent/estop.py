@@ -37,7 +37,9 @@ RELEASE_REJECTIONS = ("undecodable", "unsigned", "unknown_sender", "bad_signatur
 @dataclass(frozen=True)
 class LatchEvent:
     """What a message did: ``latched`` (a stop closed the latch), ``released`` (an operator
-    opened it), ``rejected`` (a release refused, ``reason``) or ``repeat`` (nothing changed)."""
+    opened it), ``rejected`` (a release refused, ``reason``), ``ignored`` (a latch-query answer
+    reporting a latch an operator has released since, ``reason``) or ``repeat`` (nothing
+    changed)."""
 
     kind: str
     by: str
@@ -112,8 +114,17 @@ class EstopLatch:
 
     def latch_from_peer(self, since_s: float, by: str, now_s: float) -> LatchEvent:
         """A latched node answered the latch query: latch, since ``since_s`` (its time of
-        latching, at most now) so that the operator's release of that latch releases us too."""
+        latching, at most now) so that the operator's release of that latch releases us too.
+
+        Unless this node, not latched, has already heard an operator's verified release made
+        more than ``max_skew_s`` after that latch closed: the answer then comes from a node
+        the release has not reached yet (a release and a starting node's query crossed), and
+        the operator has released what it reports (``ignored``, reason ``released_since``).
+        A latch that closed later, or within the skew of the release, latches as before."""
         since = min(since_s, now_s) if math.isfinite(since_s) else now_s
+        last_release_t = max(self._last_release_t.values(), default=-math.inf)
+        if not self.latched and since < last_release_t - self.max_skew_s:
+            return LatchEvent("ignored", by, "released_since")
         if self.latched:
             self.since_s = min(self.since_s if self.since_s is not None else since, since)
             return LatchEvent("repeat", self.by)

@@ -41,12 +41,16 @@ class EstopWatch:
     def latched(self, tick: int) -> bool:
         """The transport's latch; logs ``estop_latched`` / ``estop_reset`` on change, each naming
         who (``by``: the operator who released it, or who stopped it), and every release refused
-        (``estop_release_rejected``, with the reason)."""
+        (``estop_release_rejected``, with the reason), and every latch-query answer ignored
+        because an operator released that latch since (``estop_latch_reply_ignored``)."""
         events = getattr(self.transport, "estop_events", None)
         for event in (events() if events is not None else []):
             if event.kind == "rejected":
                 log_event(self.logger, logging.WARNING, "estop_release_rejected", tick=tick, reason=event.reason,
                           claimed=event.by[:64])
+            elif event.kind == "ignored":
+                log_event(self.logger, logging.WARNING, "estop_latch_reply_ignored", tick=tick, reason=event.reason,
+                          by=event.by[:320])
         latched = bool(self.transport.estop_latched())
         if latched != self.logged_latched:
             status = getattr(self.transport, "estop_status", None)

@@ -294,6 +294,24 @@ def test_the_latch_survives_a_restart_through_the_latch_query(fleet):
     assert parse_latch_reply(b"\xc1") is None and parse_latch_reply(msgpack.packb({"latched": False})) is None
 
 
+def test_a_latch_reply_that_crossed_the_operators_release_does_not_latch_a_starting_node(fleet):
+    _, roster, keys = fleet
+    starting = EstopLatch(Trust(None, roster))  # max_skew_s 2 s
+    assert starting.receive(estop_key("s"), release(keys, 531.0), 531.0).kind == "repeat"  # nothing latched yet
+    # A peer the release has not reached answers the query: latched since 500 s, released at 531 s.
+    event = starting.latch_from_peer(500.0, "latched at r1 by panic", 531.5)
+    assert (event.kind, event.reason) == ("ignored", "released_since") and not starting.latched
+    # A latch within the skew of the release, or after it, still latches.
+    assert starting.latch_from_peer(529.5, "latched at r2 by panic", 531.5).kind == "latched"
+    later = EstopLatch(Trust(None, roster))
+    later.receive(estop_key("s"), release(keys, 531.0), 531.0)
+    assert later.latch_from_peer(540.0, "latched at r1 by panic", 541.0).kind == "latched"
+    # An unverified release teaches nothing: the reply latches.
+    forged = EstopLatch(Trust(None, roster))
+    forged.receive(estop_key("s"), encode_estop(EstopMessage(reset=True, sender="operator", t=531.0)), 531.0)
+    assert forged.latch_from_peer(500.0, "latched at r1 by panic", 531.5).kind == "latched"
+
+
 # ----------------------------------------------------------------------------- ACL and CLI
 
 
