@@ -382,6 +382,11 @@ def _bench(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random scenes")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--laws", default=None, help="comma-separated laws (default: all)")
+    parser.add_argument("--only", default=None, metavar="NAMES",
+                        help="comma-separated scene names (e.g. random01,pack03): run only those of the suite; "
+                             "prints only, as --no-write")
+    parser.add_argument("--guard", choices=["off", "on", "both"], default="both",
+                        help="guard settings to run (default both); other than both: prints only, as --no-write")
     parser.add_argument("--out", type=Path, default=None,
                         help="markdown file to update (default: docs/benchmarks.md in a source checkout, "
                              "else ./benchmarks.md)")

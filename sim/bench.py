@@ -359,7 +359,21 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--traps: must be at least 0, got {args.traps}")
     base_scenes = scene_suite(args.scenes, args.seed)
     scenes = base_scenes + trap_suite(args.traps, args.seed)
-    tasks = [Task(scene, law, guard) for scene in scenes for law in laws for guard in (False, True)]
+    only = getattr(args, "only", None)
+    guard_choice = getattr(args, "guard", "both")
+    if only is not None:
+        wanted = [name.strip() for name in only.split(",") if name.strip()]
+        known_names = {scene["name"] for scene in scenes}
+        missing = [name for name in wanted if name not in known_names]
+        if missing or not wanted:
+            raise InputError(f"--only: no scene {missing[0] if missing else only!r} in this suite "
+                             f"(--scenes {args.scenes}, --traps {args.traps})")
+        base_scenes = [scene for scene in base_scenes if scene["name"] in wanted]
+        scenes = [scene for scene in scenes if scene["name"] in wanted]
+    if only is not None or guard_choice != "both":
+        args.no_write = True  # a subset's tables are not the suite's
+    guards = {"off": (False,), "on": (True,), "both": (False, True)}[guard_choice]
+    tasks = [Task(scene, law, guard) for scene in scenes for law in laws for guard in guards]
     console = Console(stderr=True)
     results: list[dict[str, Any]] = []
     start = time.perf_counter()
@@ -403,6 +417,12 @@ def run(args: argparse.Namespace) -> int:
         for row in table_rows:
             table.add_row(*(_cell(row, c) for c in columns))
         out.print(table)
+    if only is not None:  # a few scenes: every run on its own line too
+        for r in results:
+            ratio = "-" if r["time_ratio"] is None else f"{r['time_ratio']:.2f}"
+            out.print(f"{r['scenario']} {r['law']} guard {'on' if r['guard'] else 'off'}: "
+                      f"{'success' if r['success'] else 'failed'}, T = {r['rendezvous_time_s']} s, T/T* {ratio}, "
+                      f"stalled {r['stalled']}, reversals {r.get('command_reversals', 0)}")
     cores = args.workers
     out.print(f"{len(tasks)} runs in {wall:.1f} s wall on {cores} worker{'s' if cores > 1 else ''}")
 

@@ -128,3 +128,15 @@ def test_summary_counts_and_time_ratios():
 def test_body_rendezvous_radius_from_body_size():
     assert bench.body_rendezvous_radius(9, 0.25) == 1.0
     assert bench.body_rendezvous_radius(25, 0.25) > bench.body_rendezvous_radius(9, 0.25)
+
+
+def test_only_runs_the_named_scenes_and_writes_nothing(tmp_path, capsys):
+    args = _args(tmp_path, only="paper3,ring00", guard="on")
+    assert bench.run(args) == 0
+    runs = json.loads((tmp_path / "runs.json").read_text())
+    assert sorted((r["scenario"], r["law"], r["guard"]) for r in runs) == [
+        ("paper3", "consensus", True), ("paper3", "fast", True), ("ring00", "consensus", True), ("ring00", "fast", True)]
+    assert not (tmp_path / "benchmarks.md").exists() and not (tmp_path / "figures" / "controllers.png").exists()
+    printed = capsys.readouterr().out
+    assert "paper3 fast guard on: success" in printed
+    assert main(["bench", "controllers", "--scenes", "7", "--traps", "0", "--only", "random77", "--no-write"]) == 2
