@@ -34,8 +34,11 @@ Links (i, j) (``link_disks``): invariant Psi_ij = d_ij + beta_i + beta_j < r
     D(c, max(r/2 - margin, d/2)) of the guard without acceleration limit.
     Stale states. Robot i knows j's state only a ticks old, q^_j and v^_j: the true q_j is
     within delta of an estimate (``stale_estimate``: V a h of q^_j; with the acceleration
-    limit also a h |v^_j| / 2 + a h^2 a (a + 1) / 2 of q^_j + a h v^_j / 2, whichever is
-    smaller; below, q^_j stands for that estimate) and |v_j| <= min(V, |v^_j| + a a h) =: s_j,
+    limit, step by step the smaller of |v^_j|/2 + m a h round v^_j/2 and V round 0, summed:
+    within h (k |v^_j|/2 + a h k (k + 1)/2 + (a - k) V) of q^_j + k h v^_j / 2, k the steps
+    m <= a with |v^_j|/2 + m a h < V, never more than V a h nor than the capsule a h |v^_j|/2
+    + a h^2 a (a + 1)/2 of all steps; below, q^_j stands for that estimate) and |v_j| <=
+    min(V, |v^_j| + a a h) =: s_j,
     so beta_j <= beta(s_j) = beta^_j. With c^ = (q_i + q^_j)/2 (|c - c^| <= delta/2) and
     d >= d^ - delta,
 
@@ -179,24 +182,31 @@ def _norm(vectors: np.ndarray) -> np.ndarray:
 def stale_estimate(known: np.ndarray, velocity: np.ndarray | None, age: np.ndarray, max_speed: float,
                    max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where a robot whose state ``age`` ticks old said ``known`` (E, 2) [m] and ``velocity``
-    (E, 2) [m/s] can be now: (centre (E, 2), radius (E,) [m]). Always within V a h of the
-    state; with an acceleration limit, every command since changed by at most a h per tick
-    from the last (or the robot stopped at once, an e-stop), so it lies in the hull of the
-    segment [q^, q^ + a h v^] and the disk D(q^ + a h v^, a h^2 a (a + 1) / 2): within
-    a h |v^| / 2 + a h^2 a (a + 1) / 2 of q^ + a h v^ / 2. The smaller of the two.
-    ``speed``: |velocity| (E,) [m/s] when the caller has it already."""
+    (E, 2) [m/s] can be now: (centre (E, 2), radius (E,) [m]). It has run A = ``age`` steps
+    since, each of one tick h with a command u_m (m = 1..A) of at most V. With an
+    acceleration limit a, every command changed by at most a h from the last, or the robot
+    stopped at once (an e-stop), so u_m lies in the hull of the segment [0, v^] widened by
+    m a h, within |v^|/2 + m a h of v^/2; and within V of 0. The position is q^ + h sum_m u_m,
+    and a sum of points of disks lies in the disk of the summed centres and radii, so each
+    step may take the smaller of its two disks: with k the steps for which |v^|/2 + m a h < V
+    (the first ones), the robot is within h (k |v^|/2 + a h k (k + 1)/2 + (A - k) V) of
+    q^ + k h v^/2; never more than V A h (k = 0, the drift disk) nor than the disk of all A
+    steps widened (the capsule of before, k = A). Without a velocity or an acceleration
+    limit: V A h round q^. ``speed``: |velocity| (E,) [m/s] when the caller has it already."""
     drift = max_speed * age * tick_s
     if velocity is None or not math.isfinite(max_accel):
         return known, drift
-    travel = age * tick_s
-    capsule = 0.5 * travel * (_norm(velocity) if speed is None else speed) \
-        + 0.5 * max_accel * tick_s * tick_s * age * (age + 1.0)
-    better = capsule < drift
-    moved = better.nonzero()[0]
+    size = _norm(velocity) if speed is None else speed
+    step = max_accel * tick_s
+    # k: the steps m <= A with |v^|/2 + m a h < V
+    early = np.minimum(np.maximum(np.ceil((max_speed - 0.5 * size) / step) - 1.0, 0.0), age)
+    radius = tick_s * (0.5 * early * size + 0.5 * step * early * (early + 1.0) + (age - early) * max_speed)
+    moved = (early > 0).nonzero()[0]
     centre = known.copy()
     if moved.size:  # only stale states move their centre
-        put_rows(centre, moved, take_rows(known, moved) + scale_rows(0.5 * take_rows(travel, moved), take_rows(velocity, moved)))
-    return centre, np.where(better, capsule, drift)
+        put_rows(centre, moved, take_rows(known, moved) + scale_rows(0.5 * tick_s * take_rows(early, moved),
+                                                                     take_rows(velocity, moved)))
+    return centre, np.minimum(radius, drift)
 
 
 def _speed_bound(known: np.ndarray | None, age: np.ndarray, settings_v: float, max_accel: float,

@@ -439,6 +439,58 @@ def test_unguarded_sampled_laws_are_what_the_guard_is_for(law):
 
 # ---------------------------------------------------------------- one robot vs. the truth
 
+@settings(max_examples=2000, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    age=st.integers(0, 12),
+    tick=st.floats(0.05, 0.5),
+    max_speed=st.floats(0.1, 2.0),
+    accel=st.floats(0.2, 8.0),
+    speed_fraction=st.sampled_from([0.0, 0.3, 1.0, None]),
+    stop_probability=st.sampled_from([0.0, 0.1]),
+)
+def test_stale_estimate_contains_every_acceleration_limited_future(seed, age, tick, max_speed, accel, speed_fraction,
+                                                                    stop_probability):
+    """From a state (q^, v^), a robot runs ``age`` steps whose commands each differ from the
+    last by at most a h (pushed to that bound most of the time) and are at most V, or stop at
+    once (an e-stop): wherever it ends lies in ``stale_estimate``'s disk, which is never larger
+    than the drift disk V a h or the capsule of all steps (the bounds it replaced)."""
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=2)
+    v_known = direction / np.linalg.norm(direction) * max_speed * (rng.uniform() if speed_fraction is None else speed_fraction)
+    q_known = rng.normal(size=2)
+    centre, radius = guard.stale_estimate(q_known[None], v_known[None], np.array([float(age)]), max_speed, accel, tick)
+    speed = float(np.linalg.norm(v_known))
+    capsule = 0.5 * age * tick * speed + 0.5 * accel * tick * tick * age * (age + 1)
+    assert radius[0] <= min(max_speed * age * tick, capsule) + 1e-12
+    for _ in range(20):
+        u, q = v_known.copy(), q_known.copy()
+        for _ in range(age):
+            if rng.uniform() < stop_probability:
+                u = np.zeros(2)
+            else:
+                change = rng.normal(size=2)
+                nxt = u + change / max(np.linalg.norm(change), 1e-12) * accel * tick * (1.0 if rng.uniform() < 0.7 else rng.uniform())
+                if np.linalg.norm(nxt) > max_speed:  # the point of [u, nxt] on the speed circle
+                    d = nxt - u
+                    a2, b2, c2 = d @ d, 2 * (u @ d), u @ u - max_speed * max_speed
+                    nxt = u + d * (-b2 + math.sqrt(max(b2 * b2 - 4 * a2 * c2, 0.0))) / (2 * a2)
+                u = nxt
+            q = q + tick * u
+        assert np.linalg.norm(q - centre[0]) <= radius[0] * (1 + 1e-9) + 1e-12
+
+
+def test_stale_estimate_of_a_robot_at_rest_counts_the_speed_cap():
+    """At rest, h = 0.3, a = 2, V = 1, two steps: the first at most a h = 0.6 m/s, the second
+    at most V (not 2 a h): within 0.3 (0.6 + 1.0) = 0.48 m; the capsule said 0.54, the drift
+    disk 0.6."""
+    centre, radius = guard.stale_estimate(np.zeros((1, 2)), np.zeros((1, 2)), np.array([2.0]), 1.0, 2.0, 0.3)
+    assert np.allclose(centre, 0.0) and math.isclose(radius[0], 0.48)
+    # a fresh state is exact; without a velocity, the drift disk
+    assert guard.stale_estimate(np.ones((1, 2)), np.ones((1, 2)), np.array([0.0]), 1.0, 2.0, 0.3)[1][0] == 0.0
+    assert math.isclose(guard.stale_estimate(np.zeros((1, 2)), None, np.array([2.0]), 1.0, 2.0, 0.3)[1][0], 0.6)
+
+
 @settings(max_examples=1500, deadline=None)
 @given(
     distance=st.floats(0.3, 3.0),
