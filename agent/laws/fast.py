@@ -38,7 +38,10 @@ to its neighbours' weighted centroid c_i (walked round obstacles as above) and a
 thickness SHELL_M beyond contact round every other body it hears (s = contact distance +
 SHELL_M). The shells push back before the guard stops anyone, so a robot pressed by another
 moves aside and the pack flows into a compact cluster. Its speed is the same local-model
-rule, on the quadratic model of f_i along its descent direction.
+rule, on the quadratic model of f_i along its descent direction, in which the bodies within
+PACK_GAP_M beyond contact (its pack mates: pulled the same way, they take nearly the same
+command) move along with it: a pack pulled as a whole moves as one instead of each member
+modelling the one ahead as a wall and creeping (the guard still keeps every gap).
 """
 from __future__ import annotations
 
@@ -55,10 +58,15 @@ from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, replaced, 
 DETOUR_BUFFER_M = 0.05
 #: A step covers at most this fraction of the distance to the model's minimiser.
 STEP_FRACTION = 0.5
-#: Bodies: the soft shell round every other body starts this far beyond contact [m] ...
-SHELL_M = 0.1
+#: Bodies: the soft shell round every other body starts this far beyond contact [m] (thin: a
+#: pack of N bodies must fit within (4/3) R sqrt(N) of its centroid, a spacing of at most
+#: about 2.5 R in a hexagonal packing) ...
+SHELL_M = 0.05
 #: ... and pushes this hard per metre of overlap, against the pull of 1 per metre to the centroid.
 SHELL_STIFFNESS = 20.0
+#: Bodies closer than this beyond contact [m] count as pack mates: in the speed model they
+#: move along with the robot.
+PACK_GAP_M = 0.2
 
 
 def model_minimiser(views: LocalViews, direction: np.ndarray, log_scale: np.ndarray, bracket: np.ndarray,
@@ -106,8 +114,8 @@ def _body_velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
         pull = heading * np.linalg.norm(target - views.position, axis=1)[:, None]
     shell = inputs.contact_distance + SHELL_M
 
-    def slope_field(point: np.ndarray, attraction: np.ndarray) -> np.ndarray:
-        return -attraction + SHELL_STIFFNESS * _repulsion_gradient(point, views.body_owner, views.body_position, n, shell)
+    def slope_field(point: np.ndarray, attraction: np.ndarray, bodies: np.ndarray = views.body_position) -> np.ndarray:
+        return -attraction + SHELL_STIFFNESS * _repulsion_gradient(point, views.body_owner, bodies, n, shell)
 
     gradient = slope_field(views.position, pull)
     norm = np.linalg.norm(gradient, axis=1)
@@ -116,7 +124,12 @@ def _body_velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     lookahead = inputs.max_speed * inputs.tick_s + reach
     ahead = views.position + lookahead * direction
     slope = np.einsum("ij,ij->i", gradient, direction)
-    slope_ahead = np.einsum("ij,ij->i", slope_field(ahead, pull - lookahead * direction), direction)
+    # Pack mates (bodies within PACK_GAP_M beyond contact) take nearly the same command: in the
+    # model they move along, so a pack pulled as a whole is not modelled as jammed by itself.
+    owner = views.body_owner
+    mate = norm_rows(views.body_position - views.position[owner]) < inputs.contact_distance + PACK_GAP_M
+    bodies_ahead = views.body_position + where_rows(mate, lookahead * direction[owner], 0.0)
+    slope_ahead = np.einsum("ij,ij->i", slope_field(ahead, pull - lookahead * direction, bodies_ahead), direction)
     with np.errstate(invalid="ignore", divide="ignore"):
         minimiser = np.where(slope_ahead > slope, lookahead * slope / (slope - slope_ahead), np.inf)
     minimiser = np.where(slope < 0, minimiser, 0.0)
