@@ -56,3 +56,40 @@ def test_guarded_bodies_of_paper9_meet_within_the_agreement_radius_in_time():
     result = run_task(Task(scene, "fast", True))
     assert result["success"] and not result["collision"]
     assert result["rendezvous_time_s"] <= 17.0
+
+
+# ---------------------------------------------------------------- coincident neighbours (points)
+
+def test_one_per_cell_keeps_one_neighbour_per_cell_of_each_robot():
+    owner = np.array([0, 0, 0, 0, 1, 1])
+    points = np.array([[0.0, 0.0], [0.003, 0.002], [0.5, 0.0], [0.004, 0.001], [0.0, 0.0], [0.5, 0.0]])
+    keep = fast.one_per_cell(owner, points, 0.01)
+    assert keep.tolist() in ([0, 2, 4, 5], [1, 2, 4, 5], [2, 3, 4, 5])  # robot 0's three at the origin count once
+    assert fast.one_per_cell(owner[[0, 2, 4, 5]], points[[0, 2, 4, 5]], 0.01) is None
+    assert fast.one_per_cell(owner[:1], points[:1], 0.01) is None
+
+
+def test_one_per_cell_in_a_frame_too_large_to_pack_compares_the_triples():
+    owner = np.array([0, 0, 1, 1])
+    points = np.array([[0.0, 0.0], [0.001, 0.0], [1e16, -1e16], [1e16, -1e16]])
+    assert fast.one_per_cell(owner, points, 0.01).tolist() == [0, 2]
+
+
+def _cluster(members: int, distance: float) -> LocalViews:
+    """``members`` robots (nearly) at one point and one ``distance`` [m] away, all linked."""
+    q = np.array([[0.005, 0.005]] * members + [[distance, 0.005]])  # the cluster inside one 1 cm cell
+    q[:members] += np.random.default_rng(0).uniform(-1e-4, 1e-4, size=(members, 2))
+    n = members + 1
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+    return LocalViews(position=q, link_owner=np.array([i for i, _ in pairs]),
+                      link_position=q[np.array([j for _, j in pairs])])
+
+
+def test_a_cluster_of_coincident_robots_is_pulled_as_one_neighbour():
+    """Ten robots at one point, linked to one 2 m away: each counts its coincident neighbours
+    once, so the cluster heads for the other as fast as a pair would (0.89 m/s at h = 0.3 s;
+    counted ten times, the far robot's share of the pull was a tenth: 0.34 m/s)."""
+    inputs = LawInputs(comm_range=4.0, k=3.0, gain=5.0, max_speed=1.0, tick_s=0.3, max_accel=2.0)
+    ten, two = fast.velocity(_cluster(10, 2.0), inputs), fast.velocity(_cluster(2, 2.0), inputs)
+    assert np.allclose(ten[:10], two[0], atol=1e-3) and ten[0, 0] > 0.8
+    assert np.allclose(ten[10], two[2], atol=1e-3)

@@ -12,6 +12,13 @@ direction, and if obstacles nearer than c_i cover the direction to it the robot 
 the edge of their shadow, on the side that turns it less, right on a tie
 (``agent.laws.detour``).
 
+Coincident neighbours count once: robots that have met stay together (they see the same
+neighbours and take the same command), and counted one by one a cluster of m outweighs a
+neighbour outside it m times, so a cluster pulled by one robot crept toward it at 1/m of the
+pull a single robot would feel. Each robot keeps one of its neighbours in each cell of
+COINCIDENT_M of the shared frame (``one_per_cell``; a cluster astride a cell border counts
+once per cell it covers). The guard still sees every link.
+
 Speed. Along the unit descent direction w robot i models t -> log phi_i(q_i + t w) (the
 same minimisers as phi_i, on a scale that does not change by orders of magnitude over a step
 when a robot has many neighbours) by the quadratic whose slope is the directional derivative
@@ -67,6 +74,35 @@ SHELL_STIFFNESS = 20.0
 #: Bodies closer than this beyond contact [m] count as pack mates: in the speed model they
 #: move along with the robot.
 PACK_GAP_M = 0.2
+#: Point robots: neighbours in one cell of this size [m] of the shared frame count once
+#: (``one_per_cell``).
+COINCIDENT_M = 0.01
+
+
+def one_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> np.ndarray | None:
+    """Rows (sorted) of the links to keep so that each robot's neighbours in one square cell
+    of side ``cell_m`` [m] of the frame count once (which one of them stays is fixed by the
+    input, not by the listing order); None when every link is kept."""
+    if owner.size < 2:
+        return None
+    x = np.floor(points[:, 0] / cell_m).astype(np.int64)
+    y = np.floor(points[:, 1] / cell_m).astype(np.int64)
+    x -= x.min()
+    y -= y.min()
+    span_x, span_y = int(x.max()) + 1, int(y.max()) + 1
+    if span_x * span_y * (int(owner.max()) + 1) < 2**62:  # one exact int64 key per (owner, cell)
+        key = (owner.astype(np.int64) * span_x + x) * span_y + y
+        order = np.argsort(key)
+        ordered = key[order]
+        first = np.empty(owner.shape[0], dtype=bool)
+        first[0] = True
+        np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+        if first.all():
+            return None
+        return np.sort(order[first])
+    # a frame too large to pack: compare the triples
+    _, first_rows = np.unique(np.stack([owner.astype(np.int64), x, y], axis=1), axis=0, return_index=True)
+    return None if first_rows.size == owner.size else np.sort(first_rows)
 
 
 def model_minimiser(views: LocalViews, direction: np.ndarray, log_scale: np.ndarray, bracket: np.ndarray,
@@ -151,6 +187,14 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
         return _body_velocity(views, inputs)
     n = views.robot_count
     views.link_groups()  # kept with the views: the copies below and the guard use them too
+    keep = one_per_cell(views.link_owner, views.link_position, COINCIDENT_M)
+    if keep is not None:  # coincident neighbours count once (the guard still sees every link)
+        def rows(values: np.ndarray | None) -> np.ndarray | None:
+            return None if values is None else values[keep]
+
+        views = replaced(views, link_owner=views.link_owner[keep], link_position=views.link_position[keep],
+                         link_age_ticks=rows(views.link_age_ticks), link_confirmed=rows(views.link_confirmed),
+                         link_velocity=rows(views.link_velocity))
     links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
