@@ -12,6 +12,13 @@ direction, and if obstacles nearer than c_i cover the direction to it the robot 
 the edge of their shadow, on the side that turns it less, right on a tie
 (``agent.laws.detour``).
 
+Coincident neighbours count once: robots that have met stay together (they see the same
+neighbours and take the same command), and counted one by one a cluster of m outweighs a
+neighbour outside it m times, so a cluster pulled by one robot crept toward it at 1/m of the
+pull a single robot would feel. Each robot keeps one of its neighbours in each cell of
+COINCIDENT_M of the shared frame (``one_per_cell``; a cluster astride a cell border counts
+once per cell it covers). The guard still sees every link.
+
 Speed. Along the unit descent direction w robot i models t -> log phi_i(q_i + t w) (the
 same minimisers as phi_i, on a scale that does not change by orders of magnitude over a step
 when a robot has many neighbours) by the quadratic whose slope is the directional derivative
@@ -38,7 +45,10 @@ to its neighbours' weighted centroid c_i (walked round obstacles as above) and a
 thickness SHELL_M beyond contact round every other body it hears (s = contact distance +
 SHELL_M). The shells push back before the guard stops anyone, so a robot pressed by another
 moves aside and the pack flows into a compact cluster. Its speed is the same local-model
-rule, on the quadratic model of f_i along its descent direction.
+rule, on the quadratic model of f_i along its descent direction, in which the bodies within
+PACK_GAP_M beyond contact (its pack mates: pulled the same way, they take nearly the same
+command) move along with it: a pack pulled as a whole moves as one instead of each member
+modelling the one ahead as a wall and creeping (the guard still keeps every gap).
 """
 from __future__ import annotations
 
@@ -55,10 +65,44 @@ from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, replaced, 
 DETOUR_BUFFER_M = 0.05
 #: A step covers at most this fraction of the distance to the model's minimiser.
 STEP_FRACTION = 0.5
-#: Bodies: the soft shell round every other body starts this far beyond contact [m] ...
-SHELL_M = 0.1
+#: Bodies: the soft shell round every other body starts this far beyond contact [m] (thin: a
+#: pack of N bodies must fit within (4/3) R sqrt(N) of its centroid, a spacing of at most
+#: about 2.5 R in a hexagonal packing) ...
+SHELL_M = 0.05
 #: ... and pushes this hard per metre of overlap, against the pull of 1 per metre to the centroid.
 SHELL_STIFFNESS = 20.0
+#: Bodies closer than this beyond contact [m] count as pack mates: in the speed model they
+#: move along with the robot.
+PACK_GAP_M = 0.2
+#: Point robots: neighbours in one cell of this size [m] of the shared frame count once
+#: (``one_per_cell``).
+COINCIDENT_M = 0.01
+
+
+def one_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> np.ndarray | None:
+    """Rows (sorted) of the links to keep so that each robot's neighbours in one square cell
+    of side ``cell_m`` [m] of the frame count once (which one of them stays is fixed by the
+    input, not by the listing order); None when every link is kept."""
+    if owner.size < 2:
+        return None
+    x = np.floor(points[:, 0] / cell_m).astype(np.int64)
+    y = np.floor(points[:, 1] / cell_m).astype(np.int64)
+    x -= x.min()
+    y -= y.min()
+    span_x, span_y = int(x.max()) + 1, int(y.max()) + 1
+    if span_x * span_y * (int(owner.max()) + 1) < 2**62:  # one exact int64 key per (owner, cell)
+        key = (owner.astype(np.int64) * span_x + x) * span_y + y
+        order = np.argsort(key)
+        ordered = key[order]
+        first = np.empty(owner.shape[0], dtype=bool)
+        first[0] = True
+        np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+        if first.all():
+            return None
+        return np.sort(order[first])
+    # a frame too large to pack: compare the triples
+    _, first_rows = np.unique(np.stack([owner.astype(np.int64), x, y], axis=1), axis=0, return_index=True)
+    return None if first_rows.size == owner.size else np.sort(first_rows)
 
 
 def model_minimiser(views: LocalViews, direction: np.ndarray, log_scale: np.ndarray, bracket: np.ndarray,
@@ -106,8 +150,8 @@ def _body_velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
         pull = heading * np.linalg.norm(target - views.position, axis=1)[:, None]
     shell = inputs.contact_distance + SHELL_M
 
-    def slope_field(point: np.ndarray, attraction: np.ndarray) -> np.ndarray:
-        return -attraction + SHELL_STIFFNESS * _repulsion_gradient(point, views.body_owner, views.body_position, n, shell)
+    def slope_field(point: np.ndarray, attraction: np.ndarray, bodies: np.ndarray = views.body_position) -> np.ndarray:
+        return -attraction + SHELL_STIFFNESS * _repulsion_gradient(point, views.body_owner, bodies, n, shell)
 
     gradient = slope_field(views.position, pull)
     norm = np.linalg.norm(gradient, axis=1)
@@ -116,7 +160,12 @@ def _body_velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     lookahead = inputs.max_speed * inputs.tick_s + reach
     ahead = views.position + lookahead * direction
     slope = np.einsum("ij,ij->i", gradient, direction)
-    slope_ahead = np.einsum("ij,ij->i", slope_field(ahead, pull - lookahead * direction), direction)
+    # Pack mates (bodies within PACK_GAP_M beyond contact) take nearly the same command: in the
+    # model they move along, so a pack pulled as a whole is not modelled as jammed by itself.
+    owner = views.body_owner
+    mate = norm_rows(views.body_position - views.position[owner]) < inputs.contact_distance + PACK_GAP_M
+    bodies_ahead = views.body_position + where_rows(mate, lookahead * direction[owner], 0.0)
+    slope_ahead = np.einsum("ij,ij->i", slope_field(ahead, pull - lookahead * direction, bodies_ahead), direction)
     with np.errstate(invalid="ignore", divide="ignore"):
         minimiser = np.where(slope_ahead > slope, lookahead * slope / (slope - slope_ahead), np.inf)
     minimiser = np.where(slope < 0, minimiser, 0.0)
@@ -138,6 +187,14 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
         return _body_velocity(views, inputs)
     n = views.robot_count
     views.link_groups()  # kept with the views: the copies below and the guard use them too
+    keep = one_per_cell(views.link_owner, views.link_position, COINCIDENT_M)
+    if keep is not None:  # coincident neighbours count once (the guard still sees every link)
+        def rows(values: np.ndarray | None) -> np.ndarray | None:
+            return None if values is None else values[keep]
+
+        views = replaced(views, link_owner=views.link_owner[keep], link_position=views.link_position[keep],
+                         link_age_ticks=rows(views.link_age_ticks), link_confirmed=rows(views.link_confirmed),
+                         link_velocity=rows(views.link_velocity))
     links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
