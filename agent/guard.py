@@ -551,16 +551,6 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     return (bound <= 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M) & views.confirmed()
 
 
-def _link_rows(views: LocalViews, rows: np.ndarray) -> LocalViews:
-    """``views`` with only the links ``rows`` (sorted) of the link arrays."""
-    def pick(values: np.ndarray | None) -> np.ndarray | None:
-        return None if values is None else take_rows(values, rows)
-
-    return replaced(views, link_owner=take_rows(views.link_owner, rows), link_position=take_rows(views.link_position, rows),
-                   link_age_ticks=pick(views.link_age_ticks), link_confirmed=pick(views.link_confirmed),
-                   link_velocity=pick(views.link_velocity))
-
-
 def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
     """The views of the robots ``robots`` (sorted) alone, renumbered 0..k-1 in that order."""
     renumber = np.full(views.robot_count, -1, dtype=np.intp)
@@ -606,7 +596,7 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
         sets = constraints(views, settings)
         return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
     binding = (~slack_links(views, settings)).nonzero()[0]
-    sets = constraints(_link_rows(views, binding), settings)
+    sets = constraints(views.with_link_rows(binding), settings)
 
     def all_constraints(robots: np.ndarray) -> Constraints:
         return constraints(_robot_views(views, robots), settings)

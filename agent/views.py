@@ -100,6 +100,21 @@ class LocalViews:
             self.__dict__["_link_groups"] = cached
         return cached[2]
 
+    def with_link_rows(self, rows: np.ndarray) -> "LocalViews":
+        """These views with only the links ``rows`` (sorted, distinct) of the link arrays; the
+        link groups, if computed here, are carried over (``OwnerGroups.of_rows``)."""
+        def pick(values: np.ndarray | None) -> np.ndarray | None:
+            return None if values is None else take_rows(values, rows)
+
+        owner = take_rows(self.link_owner, rows)
+        views = replaced(self, link_owner=owner, link_position=take_rows(self.link_position, rows),
+                         link_age_ticks=pick(self.link_age_ticks), link_confirmed=pick(self.link_confirmed),
+                         link_velocity=pick(self.link_velocity))
+        groups = self.link_groups(compute=False)
+        if groups is not None:
+            views.__dict__["_link_groups"] = (owner, self.robot_count, groups.of_rows(rows))
+        return views
+
 
 #: From this many edges, per-robot sums over edges sorted by owner run as scipy's compiled
 #: CSR matrix-vector product (``OwnerGroups``); below it (an agent: one robot and its
@@ -129,6 +144,16 @@ class OwnerGroups:
         total = int(before[-1] + count[-1]) if robots.shape[0] else 0
         rows = np.repeat(first - before, count) + np.arange(total)
         return rows, np.repeat(np.arange(robots.shape[0]), count)
+
+    def of_rows(self, rows: np.ndarray) -> "OwnerGroups | None":
+        """The groups of the edges ``rows`` (sorted, distinct) alone, renumbered 0..K-1: what
+        ``owner_groups`` of their owners gives (robot i keeps the rows before ``starts[i]``
+        that are kept before it), without checking the owners again."""
+        edges = rows.shape[0]
+        if edges < GROUPED_SUM_EDGES:
+            return None
+        starts = np.searchsorted(rows, self.starts).astype(np.int64, copy=False)
+        return OwnerGroups(starts=starts, columns=_COLUMNS[:edges], ones=_ONES[:edges])
 
     def sum(self, values: np.ndarray) -> np.ndarray:
         result = np.zeros(self.starts.shape[0] - 1)

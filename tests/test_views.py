@@ -225,3 +225,26 @@ def test_rows_of_robots_from_groups_are_the_renumbered_nonzero(seed, robots):
     expected = (number[owner] >= 0).nonzero()[0]
     assert rows.dtype == expected.dtype and np.array_equal(rows, expected)
     assert renumbered.dtype == np.intp and np.array_equal(renumbered, number[owner][expected])
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 80), st.floats(0.0, 1.0))
+def test_groups_of_kept_rows_are_the_groups_of_their_owners(seed, robots, share):
+    """OwnerGroups.of_rows (what LocalViews.with_link_rows carries over): the groups of some
+    edges alone are what owner_groups of their owners gives, and None below its threshold."""
+    from agent.views import GROUPED_SUM_EDGES, LocalViews, owner_groups
+
+    rng = np.random.default_rng(seed)
+    owner = np.sort(rng.integers(0, robots, size=GROUPED_SUM_EDGES + int(rng.integers(0, 1500))))
+    kept = np.flatnonzero(rng.random(owner.size) < share)
+    carried = owner_groups(owner, robots).of_rows(kept)
+    fresh = owner_groups(owner[kept], robots)
+    assert (carried is None) == (fresh is None) == (kept.size < GROUPED_SUM_EDGES)
+    if fresh is not None:
+        assert carried.starts.dtype == fresh.starts.dtype and np.array_equal(carried.starts, fresh.starts)
+        assert np.array_equal(carried.columns, fresh.columns) and np.array_equal(carried.ones, fresh.ones)
+    views = LocalViews(position=np.zeros((robots, 2)), link_owner=owner, link_position=rng.normal(size=(owner.size, 2)))
+    views.link_groups()
+    fewer = views.with_link_rows(kept)
+    assert np.array_equal(fewer.link_owner, owner[kept]) and np.array_equal(fewer.link_position, views.link_position[kept])
+    groups = fewer.link_groups(compute=False)  # carried over, not recomputed
+    assert (groups is None) == (fresh is None) and (fresh is None or np.array_equal(groups.starts, fresh.starts))

@@ -189,12 +189,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     views.link_groups()  # kept with the views: the copies below and the guard use them too
     keep = one_per_cell(views.link_owner, views.link_position, COINCIDENT_M)
     if keep is not None:  # coincident neighbours count once (the guard still sees every link)
-        def rows(values: np.ndarray | None) -> np.ndarray | None:
-            return None if values is None else values[keep]
-
-        views = replaced(views, link_owner=views.link_owner[keep], link_position=views.link_position[keep],
-                         link_age_ticks=rows(views.link_age_ticks), link_confirmed=rows(views.link_confirmed),
-                         link_velocity=rows(views.link_velocity))
+        views = views.with_link_rows(keep)
     links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
