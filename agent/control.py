@@ -25,7 +25,7 @@ O(m) for m neighbours + obstacles, with no leave-one-out products.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,9 +36,6 @@ from agent.views import (LocalViews, norm_rows, scale_rows, segment_sum, segment
 # constraint boundary (possible only without the guard, in sampled time) sees a huge but
 # finite push back into its free space instead of NaN.
 SMALLEST_CONSTRAINT = 1e-12
-
-# Bodies across a cluster of M bodies, per sqrt(M) (see body_views).
-CLUSTER_PACKING = 0.75
 
 
 @dataclass(frozen=True)
@@ -183,28 +180,6 @@ def cap_speed(velocity: np.ndarray, max_speed: float) -> np.ndarray:
     speed = norm_rows(velocity)
     scale = np.where(speed > max_speed, max_speed / np.maximum(speed, 1e-300), 1.0)
     return scale_rows(scale, velocity)
-
-
-def body_views(views: LocalViews, contact_distance: float) -> LocalViews:
-    """The views with every linked neighbour moved toward the owner (never past it) by the
-    owner's cluster diameter D_i [m]: q'_j = q_j + min(D_i, d_ij) (q_i - q_j)/d_ij, with
-
-        D_i = c max(1, CLUSTER_PACKING sqrt(M_i)),   M_i = 1 + number of i's neighbours,
-
-    c = ``contact_distance`` (two bodies touching). Bodies cannot meet at a point: agreement
-    is a compact cluster, about sqrt(M) bodies across. Attracting robot i only to neighbours
-    farther than that (instead of to every q_j) makes the pull of robots already packed
-    around it vanish, so a pack is pulled as a whole by the robots it is not packed with yet
-    instead of jamming, each member pushing into the others. With c = 0 the views are
-    unchanged (used by the ``fast`` law)."""
-    if contact_distance <= 0 or views.link_owner.size == 0:
-        return views
-    count = np.bincount(views.link_owner, minlength=views.robot_count) + 1
-    diameter = contact_distance * take_rows(np.maximum(1.0, CLUSTER_PACKING * np.sqrt(count)), views.link_owner)
-    offset = take_rows(views.position, views.link_owner) - views.link_position
-    distance = norm_rows(offset)
-    shift = np.minimum(diameter, distance) / np.where(distance > 0, distance, 1.0)
-    return replace(views, link_position=views.link_position + scale_rows(shift, offset))
 
 
 # ---------------------------------------------------------------- bounded acceleration

@@ -143,7 +143,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, put_rows, replaced, scale_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings

@@ -15,8 +15,8 @@ and its package lists it under the group in pyproject.toml::
 
 Then ``[controller] law = "consensus"`` is valid in scenario files and robot configs (the
 error for an unknown name lists the registered ones), the brain runs it, and the bench
-benchmarks it. Math the laws share (the potential of eq. (10), its gradient, ``cap_speed``,
-``body_views``) lives in ``agent.control``.
+benchmarks it. Math the laws share (the potential of eq. (10), its gradient, ``cap_speed``)
+lives in ``agent.control``.
 
 Pure: no I/O, no clock; each law module is imported once, when its name is first used.
 """
