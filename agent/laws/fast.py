@@ -81,8 +81,9 @@ COINCIDENT_M = 0.01
 
 def one_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> np.ndarray | None:
     """Rows (sorted) of the links to keep so that each robot's neighbours in one square cell
-    of side ``cell_m`` [m] of the frame count once (which one of them stays is fixed by the
-    input, not by the listing order); None when every link is kept."""
+    of side ``cell_m`` [m] of the frame count once (the one numpy's argsort, not stable, puts
+    first among them: the same for the same input arrays, not necessarily the first listed);
+    None when every link is kept."""
     if owner.size < 2:
         return None
     x = np.floor(points[:, 0] / cell_m).astype(np.int64)
