@@ -48,9 +48,8 @@ class RuntimeStats:
     def summary(self) -> dict[str, Any]:
         """The counters, and the 50th / 99th percentiles of the timings in milliseconds
         (None before the first sample)."""
-        def percentile(values: deque, q: float) -> float | None:
-            return None if not values else round(float(np.percentile(np.fromiter(values, float), q)) * 1000, 3)
-
+        jitter, loop, latency = (_p50_p99_ms(values) for values in
+                                 (self.start_lateness_s, self.loop_time_s, self.latency_s))
         return {
             "ticks": self.ticks,
             "skipped_ticks": self.skipped_ticks,
@@ -61,13 +60,23 @@ class RuntimeStats:
             "decide_errors": self.decide_errors,
             "links_broken": self.links_broken,
             "dead_declared": self.dead_declared,
-            "jitter_p50_ms": percentile(self.start_lateness_s, 50),
-            "jitter_p99_ms": percentile(self.start_lateness_s, 99),
-            "loop_p50_ms": percentile(self.loop_time_s, 50),
-            "loop_p99_ms": percentile(self.loop_time_s, 99),
-            "latency_p50_ms": percentile(self.latency_s, 50),
-            "latency_p99_ms": percentile(self.latency_s, 99),
+            "jitter_p50_ms": jitter[0],
+            "jitter_p99_ms": jitter[1],
+            "loop_p50_ms": loop[0],
+            "loop_p99_ms": loop[1],
+            "latency_p50_ms": latency[0],
+            "latency_p99_ms": latency[1],
         }
+
+
+def _p50_p99_ms(values: deque) -> tuple[float | None, float | None]:
+    """The 50th and 99th percentiles of ``values`` [s] in milliseconds, rounded to 1 us (None,
+    None when empty). One copy of the deque and one selection for both (the stats line runs
+    in the tick loop: full deques, 400 000 samples, cost ~30 ms with a copy per percentile)."""
+    if not values:
+        return None, None
+    p50, p99 = np.percentile(np.fromiter(values, float, count=len(values)), (50, 99))
+    return round(float(p50) * 1000, 3), round(float(p99) * 1000, 3)
 
 
 def transport_counters(transport: Any) -> dict[str, Any]:
