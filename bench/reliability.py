@@ -354,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", type=Path, help="write the markdown report here")
     parser.add_argument("--trials", type=int, default=1)
     parser.add_argument("--fuzz", type=int, default=100_000, help="fuzzed inputs in total")
-    parser.add_argument("--only", help="run only rows whose name contains this")
+    parser.add_argument("--only", help="run only rows whose name contains this (with --write: the other rows "
+                                       "are kept from the report's JSON)")
     parser.add_argument("--log-dir", type=Path, metavar="DIR",
                         help="keep every trial's agent/monitor logs, result and MCAP in DIR/<row>-<n>/ "
                              "(default: a temporary directory, deleted)")
@@ -390,15 +391,38 @@ def main(argv: list[str] | None = None) -> int:
         progress.update(task, description=f"fuzzing {args.fuzz} inputs")
         fuzz = [r.as_dict() for r in fuzzing.fuzz_all(args.fuzz)]
         progress.advance(task)
-    report = render(table, fuzz)
-    print(report)
     if args.write:
+        written = table if not args.only else merged_rows(table, load_rows(args.write.with_suffix(".json")),
+                                                           [name for name, _, _ in rows(reason is None)])
+        report = render(written, fuzz)
         args.write.parent.mkdir(parents=True, exist_ok=True)
         args.write.write_text(report + kept_sections(args.write))
-        (args.write.with_suffix(".json")).write_text(json.dumps({"rows": table, "fuzz": fuzz}, indent=1))
+        (args.write.with_suffix(".json")).write_text(json.dumps({"rows": written, "fuzz": fuzz}, indent=1))
+    else:
+        report = render(table, fuzz)
+    print(report)
     ok = all(not r.get("error") and r["links_broken"] == 0 and r["obstacle_hits"] == 0 and r["collisions"] == 0
              for row in table for r in row["trials"]) and all(f["crashes"] == 0 for f in fuzz)
     return 0 if ok else 1
+
+
+def load_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of an earlier report's JSON (``[]`` if there is none or it is not one)."""
+    try:
+        rows_before = json.loads(path.read_text())["rows"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    return [row for row in rows_before if isinstance(row, dict) and isinstance(row.get("fault"), str)]
+
+
+def merged_rows(new: list[dict[str, Any]], old: list[dict[str, Any]], order: list[str]) -> list[dict[str, Any]]:
+    """The report's rows after a run of some of them (``--only``): each row just run replaces
+    the earlier one of its name, the others stay as they were; in the suite's ``order``, then
+    earlier rows the suite no longer has (so nothing measured is lost silently)."""
+    by_name = {row["fault"]: row for row in old}
+    by_name.update({row["fault"]: row for row in new})
+    ordered = [by_name.pop(name) for name in order if name in by_name]
+    return ordered + [row for row in old if row["fault"] in by_name]
 
 
 KEPT_SECTIONS = (("<!-- trust -->", "<!-- /trust -->"),)
