@@ -69,14 +69,30 @@ class RuntimeStats:
         }
 
 
+def percentiles(values: np.ndarray, quantiles_percent: tuple[float, ...]) -> list[float]:
+    """``np.percentile(values, q)`` for each q (its default, linear interpolation between the
+    two order statistics round the virtual index q/100 (n - 1)), by one ``np.partition``:
+    ``np.percentile`` goes through ``np.unique``, whose first call imports ``numpy.ma``
+    (17 ms hot, in the tick loop at the first stats line). ``values`` (n,) non-empty, finite;
+    it is partitioned in place."""
+    count = values.shape[0]
+    positions = [q / 100.0 * (count - 1) for q in quantiles_percent]
+    below = [min(int(np.floor(position)), count - 1) for position in positions]
+    above = [min(index + 1, count - 1) for index in below]
+    values.partition(sorted(set(below + above)))
+    return [float(values[low] + (values[high] - values[low]) * (position - low))
+            for position, low, high in zip(positions, below, above)]
+
+
 def _p50_p99_ms(values: deque) -> tuple[float | None, float | None]:
     """The 50th and 99th percentiles of ``values`` [s] in milliseconds, rounded to 1 us (None,
     None when empty). One copy of the deque and one selection for both (the stats line runs
-    in the tick loop: full deques, 400 000 samples, cost ~30 ms with a copy per percentile)."""
+    in the tick loop: with full deques, 400 000 samples, it took 21 ms with a copy and a
+    ``np.percentile`` per percentile)."""
     if not values:
         return None, None
-    p50, p99 = np.percentile(np.fromiter(values, float, count=len(values)), (50, 99))
-    return round(float(p50) * 1000, 3), round(float(p99) * 1000, 3)
+    p50, p99 = percentiles(np.fromiter(values, float, count=len(values)), (50.0, 99.0))
+    return round(p50 * 1000, 3), round(p99 * 1000, 3)
 
 
 def transport_counters(transport: Any) -> dict[str, Any]:

@@ -4,9 +4,12 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from agent.stats import Every, RuntimeStats, transport_counters
+from agent.stats import Every, RuntimeStats, percentiles, transport_counters
 
 
 def test_modes_are_counted_hal_fault_holds_separately():
@@ -63,3 +66,12 @@ def test_transport_counters_only_nonzero_drops_and_nothing_without_statistics():
 def test_every_is_due_once_per_period():
     every = Every(10.0, start_s=100.0)
     assert [every.due(t) for t in (105.0, 110.0, 115.0, 119.9, 120.0)] == [False, True, False, False, True]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(min_value=-1e3, max_value=1e3, allow_nan=False), min_size=1, max_size=300),
+       st.lists(st.floats(min_value=0.0, max_value=100.0), min_size=1, max_size=4))
+def test_percentiles_are_numpys_linear_percentiles(values, quantiles):
+    expected = np.percentile(np.array(values), quantiles)
+    got = percentiles(np.array(values), tuple(quantiles))
+    assert got == pytest.approx(list(expected), rel=1e-12, abs=1e-9)
