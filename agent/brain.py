@@ -78,9 +78,31 @@ def contact_distance(settings: ControllerSettings) -> float:
     return 2.1 * (settings.robot_radius + settings.margin)
 
 
-def decide(views: LocalViews, settings: ControllerSettings) -> np.ndarray:
+def rejoin_velocity(position: np.ndarray, velocity: np.ndarray, toward: np.ndarray, max_speed: float) -> np.ndarray:
+    """The law's ``velocity`` (N, 2) [m/s] of robots at ``position`` (N, 2) [m] with a pull
+    of ``max_speed`` toward ``toward`` (N, 2) [m] added and the sum capped at ``max_speed``;
+    rows of ``toward`` that are NaN (no robot to rejoin), or at the robot's own position,
+    keep the law's velocity. The pull brings back a neighbour lost to a partition (declared
+    dead, heard again out of link range): nothing in the law pulls toward a robot it has no
+    link to, and two groups that met apart stay apart (``agent.runtime``)."""
+    offset = toward - position
+    distance = np.hypot(offset[:, 0], offset[:, 1])
+    pulled = np.isfinite(distance) & (distance > 0)
+    if not pulled.any():
+        return velocity
+    result = velocity.copy()
+    wanted = velocity[pulled] + max_speed * offset[pulled] / distance[pulled, None]
+    speed = np.hypot(wanted[:, 0], wanted[:, 1])
+    result[pulled] = wanted * np.minimum(1.0, max_speed / np.maximum(speed, 1e-300))[:, None]
+    return result
+
+
+def decide(views: LocalViews, settings: ControllerSettings, rejoin_toward: np.ndarray | None = None) -> np.ndarray:
     """Velocity command u_i for every robot of ``views``, (N, 2) [m/s], capped at max_speed
-    and, with ``settings.guard``, limited by the safety guard."""
+    and, with ``settings.guard``, limited by the safety guard. ``rejoin_toward`` (N, 2) [m]
+    (NaN rows: none): with the guard on, the law's command also pulls each robot toward
+    that point (``rejoin_velocity``) before the guard limits it, so every link and clearance
+    holds while it does; without the guard it is ignored (nothing would keep the links)."""
     inputs = laws.LawInputs(
         comm_range=settings.comm_range,
         k=settings.k,
@@ -93,6 +115,9 @@ def decide(views: LocalViews, settings: ControllerSettings) -> np.ndarray:
     )
     velocity = laws.law_velocity(settings.law, views, inputs)
     if settings.guard:
+        if rejoin_toward is not None:
+            velocity = rejoin_velocity(views.position, velocity, np.asarray(rejoin_toward, dtype=float).reshape(-1, 2),
+                                       settings.max_speed)
         velocity = guard.limit_velocity(views, velocity, settings)
     return velocity
 

@@ -19,6 +19,10 @@ Safety rules applied here (decisions stay in ``agent.brain``):
 - a linked neighbour silent ``dead_after_s`` (no signed state of its own accepted; a
   liveliness token, which anyone can declare, does not count) -> declared dead, link
   removed, logged at ERROR;
+- such a lost neighbour heard again but out of link range (a partition that healed after
+  the two groups moved apart) -> with the guard on, the law's command also pulls toward
+  the nearest one (``agent.brain.rejoin_velocity``; logged ``rejoin``) until a link to it
+  forms again (``rejoined``): else two groups that met apart would stay apart;
 - before the first move the robot asks the swarm's latched nodes (``query_estop_latch``):
   a robot restarted during an e-stop starts stopped;
 - nothing a neighbour sends can raise out of the loop (the transport validates; a failing
@@ -152,6 +156,10 @@ class AgentRuntime:
         carry a larger one, so its seq may start from 0 again."""
         self.moved = False
         self.peers = PeerWatch(self.logger)
+        self.lost: dict[str, float] = {}
+        """Neighbours declared dead while linked, not linked again yet -> when [wall s]."""
+        self._rejoining: str | None = None
+        self._rejoin_max_age_ticks = 2 * config.beacon_every_ticks + 2
         self.death = DeathWatch(config.dead_after_s, self.logger)
         self.startup = StartUp(config.id, config.startup_ticks, self.logger)
         self.following = Following(transport, self.settings, config.tick_s, config.beacon_every_ticks,
@@ -265,13 +273,14 @@ class AgentRuntime:
         to_hear = self.transport.alive_peers() | set(self.config.expected_peers)
         starting = (self.startup.holding(tick, self.moved, states, self.links, to_hear, self.death.dead)
                     or (not self.moved and self.estop.swarm_may_be_stopped(tick, states)))
+        rejoin = self._rejoin_target(tick, position, states)
         mode = tick_mode(estop, fault, stale, starting)
         # Holding (stale neighbours, start-up) brakes as hard as the guard plans with, which
         # keeps its invariants (agent.guard); an e-stop or a HAL fault stops the wheels.
         velocity = np.zeros(2) if estop or fault is not None else holding_velocity(self.velocity, self.settings)
         self.stats.count_mode(mode, fault is not None)
         if mode == "run":
-            mode, velocity = self._decide_or_hold(tick, position, usable, ages)
+            mode, velocity = self._decide_or_hold(tick, position, usable, ages, rejoin)
         self._set_mode(tick, mode, stale, fault)
         self.velocity = velocity = self._actuate(tick, velocity, estop, fault)
         self.moved = self.moved or float(np.linalg.norm(velocity)) > 0.0
@@ -333,7 +342,27 @@ class AgentRuntime:
         self.stats.dead_declared += len(newly_dead)
         if newly_dead:
             self.links = frozenset(j for j in self.links if j not in newly_dead)
+            self.lost.update({j: now_s for j in newly_dead})
         return newly_dead
+
+    def _rejoin_target(self, tick: int, position: np.ndarray, states: States) -> np.ndarray | None:
+        """Where to pull toward this tick (``agent.brain.rejoin_velocity``): the nearest lost
+        neighbour (declared dead while linked) that is alive again (a state accepted since)
+        and was heard within two beacon periods, or None. A lost neighbour linked again is
+        forgotten (``rejoined``); ``rejoin`` is logged when the one pulled toward changes."""
+        for j in sorted(j for j in self.lost if j in self.links):
+            del self.lost[j]
+            log_event(self.logger, logging.INFO, "rejoined", tick=tick, neighbour=j)
+        distances = {j: float(np.linalg.norm(np.asarray(states[j][0].pos) - position)) for j in self.lost
+                     if j in states and j not in self.death.dead
+                     and tick - states[j][0].tick <= self._rejoin_max_age_ticks}
+        nearest = min(distances, key=lambda j: (distances[j], j)) if distances else None
+        if nearest != self._rejoining:
+            if nearest is not None:
+                log_event(self.logger, logging.INFO, "rejoin", tick=tick, neighbour=nearest,
+                          distance_m=round(distances[nearest], 3))
+            self._rejoining = nearest
+        return None if nearest is None else np.asarray(states[nearest][0].pos, dtype=float)
 
     def _update_links(self, tick: int, position: np.ndarray, states: States,
                       usable: dict[str, StateMessage]) -> frozenset[str]:
@@ -361,16 +390,18 @@ class AgentRuntime:
         return broken
 
     def _decide_or_hold(self, tick: int, position: np.ndarray, usable: dict[str, StateMessage],
-                        ages: dict[str, int]) -> tuple[str, np.ndarray]:
-        """``("run", velocity)`` from the brain, or ``("hold", 0)`` if deciding failed: a bug
-        or a pathological scene must not stop the loop (``decide_failed`` is logged)."""
+                        ages: dict[str, int], rejoin: np.ndarray | None = None) -> tuple[str, np.ndarray]:
+        """``("run", velocity)`` from the brain (pulled toward ``rejoin`` [m] if given), or
+        ``("hold", 0)`` if deciding failed: a bug or a pathological scene must not stop the
+        loop (``decide_failed`` is logged)."""
         try:
             centers, radii = obstacles_in_range(position, *self._known_obstacles, self.hal.obstacles(),
                                                 self.config.obstacle_sensing_range)
             # Other bodies (linked or not) matter only for robots with a body radius (the guard).
             views = views_from_states(position, self.robot_id, self.links, usable, ages, centers, radii,
                                       with_bodies=self.settings.robot_radius > 0, velocity=self.velocity)
-            velocity = np.asarray(decide(views, self.settings), dtype=float).reshape(-1, 2)[0]
+            velocity = np.asarray(decide(views, self.settings, None if rejoin is None else rejoin.reshape(1, 2)),
+                                  dtype=float).reshape(-1, 2)[0]
             if not np.all(np.isfinite(velocity)):
                 raise FloatingPointError(f"brain returned a non-finite velocity {velocity.tolist()}")
             return "run", velocity

@@ -373,7 +373,7 @@ def test_a_failing_decision_holds_for_the_tick_and_the_loop_goes_on(monkeypatch,
 
     calls = Counter()
 
-    def broken_decide(views, settings):
+    def broken_decide(views, settings, rejoin_toward=None):
         calls["n"] += 1
         if calls["n"] == 2:
             return np.array([[math.nan, 0.0]])
@@ -554,3 +554,44 @@ def test_tick_mode_estop_wins_then_a_hal_fault_a_stale_link_or_start_up_hold():
     assert tick_mode(False, None, frozenset({"b"}), False) == "hold"
     assert tick_mode(False, None, frozenset(), True) == "hold"
     assert tick_mode(False, None, frozenset(), False) == "run"
+
+
+def test_a_lost_neighbour_heard_again_out_of_range_is_pulled_back_in_and_linked_again(log_lines):
+    # b is declared dead after a silence (a partition), then heard again 6 m away (r = 4 m):
+    # nothing in the law pulls toward a robot it has no link to, so a moves toward b until
+    # the link forms again, then forgets it was lost.
+    config = make_config(controller={"law": "fast", "gain": 1.0, "max_speed": 1.0, "guard": True, "max_accel": 2.0})
+    runtime, transport, clock, hal = make_runtime(config)
+    follow(transport, "b", (2.0, 0.0), until=3)
+    steps(runtime, clock, range(0, 4))
+    assert runtime.links == {"b"}
+    tick = 4
+    while "b" not in runtime.death.dead:
+        steps(runtime, clock, [tick])
+        tick += 1
+    assert runtime.lost.keys() == {"b"} and runtime.links == frozenset()
+    start = hal.read().x_m
+    far = start + 6.0
+    transport.on_wait = lambda t: transport.put("b", t, (far, 0.0), ())
+    reports = steps(runtime, clock, range(tick, tick + 80))
+    linked_at = next(r.tick for r in reports if "b" in r.links)
+    assert hal.read().x_m > start + 1.5  # it went toward b ...
+    assert far - hal.read().x_m < 4.0  # ... into link range, and the link formed
+    assert runtime.lost == {}
+    events = [e for e in log_lines() if e["event"] in ("rejoin", "rejoined")]
+    assert [e["event"] for e in events] == ["rejoin", "rejoined"]
+    assert events[0]["neighbour"] == "b" and events[0]["distance_m"] > 5.0 and events[1]["tick"] == linked_at
+
+
+def test_a_lost_neighbour_pulls_nothing_without_the_guard():
+    runtime, transport, clock, hal = make_runtime()  # paper law, guard off
+    follow(transport, "b", (2.0, 0.0), until=3)
+    steps(runtime, clock, range(0, 4))
+    tick = 4
+    while "b" not in runtime.death.dead:
+        steps(runtime, clock, [tick])
+        tick += 1
+    start = hal.read().x_m
+    transport.on_wait = lambda t: transport.put("b", t, (start + 6.0, 0.0), ())
+    steps(runtime, clock, range(tick, tick + 30))
+    assert hal.read().x_m == pytest.approx(start)  # no link, no pull: the paper's law stands still
