@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from agent import laws
 from agent.brain import ControllerSettings, decide
@@ -182,3 +183,53 @@ def test_detour_turns_the_blocked_robots_exactly_as_before():
         straight = _detour_before(position, target, owner[:0], centre[:0], radius[:0])
         blocked_seen += int(np.any(got != straight, axis=1).sum())
     assert blocked_seen > 50  # the scenes do turn robots
+
+
+def _first_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> list[int]:
+    """The rows ``agent.laws.fast.one_per_cell`` keeps, one by one: of each robot's links in one
+    cell (floor(x / cell), floor(y / cell)) the first listed."""
+    seen: set[tuple[int, float, float]] = set()
+    rows = []
+    for row, (robot, (x, y)) in enumerate(zip(owner.tolist(), points.tolist())):
+        key = (robot, float(np.floor(x / cell_m)), float(np.floor(y / cell_m)))
+        if key not in seen:
+            seen.add(key)
+            rows.append(row)
+    return rows
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robots=st.integers(1, 40), links=st.integers(0, 600),
+       spread=st.sampled_from([0.005, 0.03, 1.0, 100.0]), sorted_owners=st.booleans())
+def test_one_per_cell_keeps_each_robot_s_first_listed_link_in_each_cell(seed, robots, links, spread, sorted_owners):
+    """The packed sort gives the rows a plain walk over the links keeps (owners sorted, as the
+    simulator's links are, or not; neighbours piled into a few cells or spread out, negative
+    coordinates and points on cell borders included)."""
+    from agent.laws.fast import one_per_cell
+
+    rng = np.random.default_rng(seed)
+    owner = rng.integers(0, robots, size=links)
+    if sorted_owners:
+        owner.sort()
+    points = rng.uniform(-spread, spread, size=(links, 2))
+    on_border = rng.random(links) < 0.2
+    points[on_border] = np.round(points[on_border] / 0.01) * 0.01  # exactly on a cell border (or a hair off)
+    copied = rng.random(links) < 0.3
+    if links:
+        points[copied] = points[rng.integers(0, links, size=int(copied.sum()))]  # same point, other links
+    expected = _first_per_cell(owner, points, 0.01)
+    keep = one_per_cell(owner, points, 0.01)
+    if keep is None:
+        assert expected == list(range(links))
+    else:
+        assert keep.dtype.kind == "i" and keep.tolist() == expected and len(expected) < links
+
+
+def test_one_per_cell_beyond_the_packed_key_keeps_the_first_listed_too():
+    """A frame too large for one int64 per (owner, cell, row) falls back to comparing triples,
+    with the same rows."""
+    from agent.laws.fast import one_per_cell
+
+    owner = np.array([0, 0, 0, 1, 1, 1])
+    points = np.array([[0.0, 0.0], [1e15, 0.0], [0.001, 0.0], [-1e15, 5.0], [-1e15, 5.001], [3.0, 3.0]])
+    assert one_per_cell(owner, points, 0.01).tolist() == _first_per_cell(owner, points, 0.01) == [0, 1, 3, 5]

@@ -81,9 +81,8 @@ COINCIDENT_M = 0.01
 
 def one_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> np.ndarray | None:
     """Rows (sorted) of the links to keep so that each robot's neighbours in one square cell
-    of side ``cell_m`` [m] of the frame count once (the one numpy's argsort, not stable, puts
-    first among them: the same for the same input arrays, not necessarily the first listed);
-    None when every link is kept."""
+    of side ``cell_m`` [m] of the frame count once: of the links of one robot in one cell, the
+    first listed; None when every link is kept."""
     if owner.size < 2:
         return None
     x = np.floor(points[:, 0] / cell_m).astype(np.int64)
@@ -91,17 +90,28 @@ def one_per_cell(owner: np.ndarray, points: np.ndarray, cell_m: float) -> np.nda
     x -= x.min()
     y -= y.min()
     span_x, span_y = int(x.max()) + 1, int(y.max()) + 1
-    if span_x * span_y * (int(owner.max()) + 1) < 2**62:  # one exact int64 key per (owner, cell)
-        key = (owner.astype(np.int64) * span_x + x) * span_y + y
-        order = np.argsort(key)
-        ordered = key[order]
-        first = np.empty(owner.shape[0], dtype=bool)
+    edges = owner.shape[0]
+    row_bits = (edges - 1).bit_length()
+    if span_x * span_y * (int(owner.max()) + 1) < 2 ** (63 - row_bits):
+        # one exact int64 per link: its (owner, cell) key above its row, so one plain sort
+        # (no argsort) orders the links by key and each key's first listed link first
+        packed = owner.astype(np.int64) * span_x
+        packed += x
+        packed *= span_y
+        packed += y
+        packed <<= row_bits
+        packed |= np.arange(edges)
+        packed.sort()
+        key = packed >> row_bits
+        first = np.empty(edges, dtype=bool)
         first[0] = True
-        np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+        np.not_equal(key[1:], key[:-1], out=first[1:])
         if first.all():
             return None
-        return np.sort(order[first])
-    # a frame too large to pack: compare the triples
+        keep = np.empty(edges, dtype=bool)
+        keep[packed & ((1 << row_bits) - 1)] = first  # the rows are a permutation: no masked gather
+        return keep.nonzero()[0]
+    # a frame too large to pack: compare the triples (np.unique: each triple's first occurrence)
     _, first_rows = np.unique(np.stack([owner.astype(np.int64), x, y], axis=1), axis=0, return_index=True)
     return None if first_rows.size == owner.size else np.sort(first_rows)
 
