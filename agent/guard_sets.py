@@ -282,22 +282,39 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     disk_limit = (sets.disk_radius - sets.disk_reach_or_zero() * take_rows(reach, sets.disk_owner)) - 2 * EPS
     plane_limit = (sets.plane_offset - sets.plane_reach_or_zero() * take_rows(reach, sets.plane_owner)) - 2 * EPS
     y = points.copy()
+    # Each round as the plain version (``_project_plain`` in tests/test_guard.py) in fewer
+    # calls: the offsets of the disks and the half-planes' normals in one array (the unit
+    # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane).
+    offset = np.empty((owner.shape[0], 2))
+    offset[k:] = sets.plane_normal
+    length = np.ones(owner.shape[0])
+    violation = np.empty(owner.shape[0])
+    dx, dy, plane_x, plane_y = offset[:k, 0], offset[:k, 1], sets.plane_normal[:, 0], sets.plane_normal[:, 1]
     for _ in range(rounds):
-        at = take_rows(y, owner)  # each constraint's robot's point: disks first, then half-planes
-        disk_distance, disk_unit = unit(at[:k] - sets.disk_center)
-        violation = np.concatenate([disk_distance - disk_limit, dot_rows(sets.plane_normal, at[k:]) - plane_limit])
+        at = y.take(owner, axis=0)  # each constraint's robot's point: disks first, then half-planes
+        np.subtract(at[:k], sets.disk_center, out=offset[:k])
+        np.sqrt(dx * dx + dy * dy, out=length[:k])
+        np.subtract(length[:k], disk_limit, out=violation[:k])
+        along = plane_x * at[k:, 0]
+        along += plane_y * at[k:, 1]
+        along += 0.0  # as dot_rows
+        np.subtract(along, plane_limit, out=violation[k:])
         worst = np.zeros(n)
         np.maximum.at(worst, owner, violation)
-        candidates = ((violation > 0) & (violation == take_rows(worst, owner))).nonzero()[0]
+        candidates = ((violation > 0) & (violation == worst.take(owner))).nonzero()[0]
         if candidates.size == 0:
             break
         pick = np.full(n, -1, dtype=np.intp)
-        pick[take_rows(owner, candidates)] = candidates  # one most violated constraint per robot
+        pick[owner.take(candidates)] = candidates  # one most violated constraint per robot
         chosen = pick[pick >= 0]
-        moved = take_rows(owner, chosen)
-        # disk: radially (its unit offset), half-plane: along its normal
-        toward = np.concatenate([disk_unit, sets.plane_normal])
-        put_rows(y, moved, take_rows(y, moved) + scale_rows(-take_rows(violation, chosen), take_rows(toward, chosen)))
+        moved = owner.take(chosen)
+        # disk: radially (``unit`` of its offset: (1, 0) at length 0), half-plane: along its normal
+        chosen_length = length.take(chosen)
+        toward = offset.take(chosen, axis=0) / np.where(chosen_length > 0, chosen_length, 1.0)[:, None]
+        at_centre = (chosen_length == 0).nonzero()[0]
+        if at_centre.size:
+            toward[at_centre] = (1.0, 0.0)
+        y[moved] = y.take(moved, axis=0) + (-violation.take(chosen))[:, None] * toward
     return y
 
 

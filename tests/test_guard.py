@@ -626,3 +626,61 @@ def test_ray_cones_are_the_rotated_directions(seed, rays):
     expected = np.concatenate([guard.rotate(ray_toward, 0.75 * np.pi), guard.rotate(ray_toward, -0.75 * np.pi)])
     assert rays == 0 or sets.ray.any()
     assert sets.cone_normal.shape == expected.shape and sets.cone_normal.tobytes() == expected.tobytes()
+
+
+def _project_plain(points, sets, reach=None, rounds=6):  # noqa: ANN001, ANN202
+    """agent.guard_sets.project as it was: every disk's unit offset each round, the chosen
+    constraint's step by the row helpers."""
+    from agent.views import dot_rows, put_rows, scale_rows, take_rows
+
+    n, k = points.shape[0], sets.disk_owner.shape[0]
+    owner = np.concatenate([sets.disk_owner, sets.plane_owner])
+    if owner.size == 0:
+        return points
+    reach = np.zeros(n) if reach is None else reach
+    disk_limit = (sets.disk_radius - sets.disk_reach_or_zero() * take_rows(reach, sets.disk_owner)) - 2 * guard.EPS
+    plane_limit = (sets.plane_offset - sets.plane_reach_or_zero() * take_rows(reach, sets.plane_owner)) - 2 * guard.EPS
+    y = points.copy()
+    for _ in range(rounds):
+        at = take_rows(y, owner)
+        disk_distance, disk_unit = guard.unit(at[:k] - sets.disk_center)
+        violation = np.concatenate([disk_distance - disk_limit, dot_rows(sets.plane_normal, at[k:]) - plane_limit])
+        worst = np.zeros(n)
+        np.maximum.at(worst, owner, violation)
+        candidates = ((violation > 0) & (violation == take_rows(worst, owner))).nonzero()[0]
+        if candidates.size == 0:
+            break
+        pick = np.full(n, -1, dtype=np.intp)
+        pick[take_rows(owner, candidates)] = candidates
+        chosen = pick[pick >= 0]
+        moved = take_rows(owner, chosen)
+        toward = np.concatenate([disk_unit, sets.plane_normal])
+        put_rows(y, moved, take_rows(y, moved) + scale_rows(-take_rows(violation, chosen), take_rows(toward, chosen)))
+    return y
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 30), st.integers(1, 8), st.booleans())
+def test_projection_is_the_plain_projection_bit_for_bit(seed, robots, rounds, on_centres):
+    """agent.guard_sets.project (the chosen constraint's unit vector alone, one offset array for
+    disks and normals) moves every point exactly as the plain version, points on a disk's
+    centre (its unit vector (1, 0)), ties between constraints and robots without any included."""
+    rng = np.random.default_rng(seed)
+    sets = _random_constraints(rng, robots)
+    if sets.plane_owner.size:
+        sets = guard.Constraints(**{**sets.__dict__, "plane_normal": guard.unit(sets.plane_normal)[1]})
+    points = rng.normal(size=(robots, 2))
+    if on_centres and sets.disk_owner.size:  # some robots exactly on one of their disks' centres
+        points[sets.disk_owner] = sets.disk_center
+    if sets.disk_owner.size > 1 and rng.random() < 0.5:  # a repeated disk: tied violations
+        sets = guard.stack(sets, robots, guard.Constraints(
+            disk_owner=sets.disk_owner[:1], disk_center=sets.disk_center[:1], disk_radius=sets.disk_radius[:1],
+            disk_reach=sets.disk_reach[:1], plane_owner=sets.plane_owner[:0], plane_normal=sets.plane_normal[:0],
+            plane_offset=sets.plane_offset[:0], plane_reach=sets.plane_reach[:0], hold=sets.hold[:0]))
+        sets = guard.Constraints(**{**sets.__dict__, "disk_owner": sets.disk_owner % robots,
+                                    "plane_owner": sets.plane_owner % robots, "hold": sets.hold[:robots],
+                                    "blocking_owner": sets.blocking_owner % robots})
+    reach = rng.uniform(0.0, 0.3, size=robots)
+    got = guard.project(points, sets, reach, rounds)
+    expected = _project_plain(points, sets, reach, rounds)
+    assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
