@@ -143,7 +143,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, squared_norm_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -173,6 +173,9 @@ SLACK_M = 1e-6
 # ... and the number of links from which ``limit_velocity`` leaves such links out (an agent,
 # with a handful, plans with all of them: the same commands either way).
 SLACK_SPLIT_LINKS = 256
+# ... and how much less room a fresh link's squared test leaves than the bound itself [m]
+# (far above the round-off of the test, far below SLACK_M).
+SLACK_RESERVE_M = 1e-12
 
 
 def _norm(vectors: np.ndarray) -> np.ndarray:
@@ -539,16 +542,25 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     own_speed = _norm(views.own_velocity())
     fastest = own_speed + a * h
     # per robot: how far its next point can get from q_i plus its largest reach, less beta_i / 2
-    spread = take_rows(h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h), owner)
-    bound = 0.5 * norm_rows(views.link_position - take_rows(views.position, owner)) + spread
+    spread = h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h)
+    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
+    limit = 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M
+    # A fresh link: d / 2 + spread <= limit, compared as d^2 <= (2 (limit - spread))^2 per robot
+    # (SLACK_RESERVE_M less, so that rounding can only call a link binding, never slack).
+    room = 2.0 * (limit - spread) - SLACK_RESERVE_M
+    room_sq = np.where(room > 0, room * room, -1.0)
+    offset = views.link_position - take_rows(views.position, owner)
+    slack = squared_norm_rows(offset) <= take_rows(room_sq, owner)
     age = views.ages()
     stale = (age > 0).nonzero()[0]
-    if stale.size:
+    if stale.size:  # a stale state moves the bound on: as it was, for those links alone
         travel = take_rows(age, stale) * h
         moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
-        bound[stale] += moved + 0.5 * v * travel
-    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
-    return (bound <= 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M) & views.confirmed()
+        bound = 0.5 * norm_rows(take_rows(offset, stale)) + take_rows(spread, take_rows(owner, stale)) \
+            + (moved + 0.5 * v * travel)
+        slack[stale] = bound <= limit
+    slack &= views.confirmed()
+    return slack
 
 
 def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:

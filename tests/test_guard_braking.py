@@ -462,3 +462,51 @@ def test_planning_without_the_links_that_cannot_bind_gives_the_same_commands(see
         patch.setattr(guard, "SLACK_SPLIT_LINKS", 0)
         split = guard.limit_velocity(views, desired, s)
     assert every.tobytes() == split.tobytes()
+
+
+def _slack_links_plain(views: LocalViews, s: ControllerSettings) -> tuple[np.ndarray, np.ndarray, float]:
+    """guard.slack_links as it was (every link's bound d/2 + spread (+ the stale terms) against
+    the limit): (slack (E,), bound (E,), limit)."""
+    v, h, m, a = s.max_speed, s.tick_s, s.margin, s.max_accel
+    owner = views.link_owner
+    own_speed = np.linalg.norm(views.own_velocity(), axis=1)
+    fastest = own_speed + a * h
+    spread = (h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h))[owner]
+    bound = 0.5 * np.linalg.norm(views.link_position - views.position[owner], axis=1) + spread
+    stale = np.flatnonzero(views.ages() > 0)
+    travel = views.ages()[stale] * h
+    bound[stale] += 0.25 * travel * np.linalg.norm(views.link_velocity[stale], axis=1) + 0.5 * v * travel
+    limit = 0.5 * (s.comm_range - 2.0 * m - float(braking_travel(np.array([v]), a, h)[0])) - guard.SLACK_M
+    return (bound <= limit) & views.confirmed(), bound, limit
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robot_count=st.integers(2, 80), accel=st.floats(0.3, 5.0),
+       stretch=st.sampled_from([1.0, 1.6, 2.2]))
+def test_slack_links_squared_test_is_the_bound_up_to_its_reserve(seed, robot_count, accel, stretch):
+    """guard.slack_links compares a fresh link's squared length with its owner's room: every
+    link it calls slack the plain bound calls slack, and it calls binding only links whose
+    bound is within SLACK_RESERVE_M (and round-off) of the limit; stale links get the plain
+    bound itself (random scenes, links stretched toward r)."""
+    rng = np.random.default_rng(seed)
+    s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel)
+    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
+    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
+                          "link_position": views.link_position * stretch})
+    # some links moved to about the length at which they stop being slack (within 1 mm, 1 um, 1e-13 m)
+    _, bound, limit = _slack_links_plain(views, s)
+    length = np.linalg.norm(views.link_position - views.position[views.link_owner], axis=1)
+    edge = np.flatnonzero(rng.random(length.shape[0]) < 0.3)
+    target = np.maximum(length[edge] + 2.0 * (limit - bound[edge]), 0.0) \
+        + rng.choice([1e-3, 1e-6, 1e-13], size=edge.size) * rng.uniform(-1.0, 1.0, size=edge.size)
+    direction = rng.normal(size=(edge.size, 2))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
+    known = views.link_position.copy()
+    known[edge] = views.position[views.link_owner[edge]] + np.maximum(target, 0.0)[:, None] * direction
+    views = LocalViews(**{**views.__dict__, "link_position": known})
+    got = guard.slack_links(views, s)
+    expected, bound, limit = _slack_links_plain(views, s)
+    assert got.dtype == bool and got.shape == expected.shape
+    assert not np.any(got & ~expected)
+    differ = np.flatnonzero(got != expected)
+    assert np.all(views.ages()[differ] == 0) and np.all(bound[differ] > limit - 2 * guard.SLACK_RESERVE_M - 1e-14)
