@@ -608,7 +608,7 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
         sets = constraints(views, settings)
         return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
     binding = (~slack_links(views, settings)).nonzero()[0]
-    sets = constraints(views.with_link_rows(binding), settings)
+    sets = constraints(views.with_link_rows(binding, with_groups=False), settings)  # no sums over links
 
     def all_constraints(robots: np.ndarray) -> Constraints:
         return constraints(_robot_views(views, robots), settings)

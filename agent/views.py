@@ -100,9 +100,10 @@ class LocalViews:
             self.__dict__["_link_groups"] = cached
         return cached[2]
 
-    def with_link_rows(self, rows: np.ndarray) -> "LocalViews":
+    def with_link_rows(self, rows: np.ndarray, with_groups: bool = True) -> "LocalViews":
         """These views with only the links ``rows`` (sorted, distinct) of the link arrays; the
-        link groups, if computed here, are carried over (``OwnerGroups.of_rows``)."""
+        link groups, if computed here, are carried over (``OwnerGroups.of_rows``) unless
+        ``with_groups`` is False (a caller that sums nothing over the links)."""
         def pick(values: np.ndarray | None) -> np.ndarray | None:
             return None if values is None else take_rows(values, rows)
 
@@ -110,7 +111,7 @@ class LocalViews:
         views = replaced(self, link_owner=owner, link_position=take_rows(self.link_position, rows),
                          link_age_ticks=pick(self.link_age_ticks), link_confirmed=pick(self.link_confirmed),
                          link_velocity=pick(self.link_velocity))
-        groups = self.link_groups(compute=False)
+        groups = self.link_groups(compute=False) if with_groups else None
         if groups is not None:
             views.__dict__["_link_groups"] = (owner, self.robot_count, groups.of_rows(rows))
         return views

@@ -248,3 +248,7 @@ def test_groups_of_kept_rows_are_the_groups_of_their_owners(seed, robots, share)
     assert np.array_equal(fewer.link_owner, owner[kept]) and np.array_equal(fewer.link_position, views.link_position[kept])
     groups = fewer.link_groups(compute=False)  # carried over, not recomputed
     assert (groups is None) == (fresh is None) and (fresh is None or np.array_equal(groups.starts, fresh.starts))
+    bare = views.with_link_rows(kept, with_groups=False)  # the guard's binding links: no groups carried
+    assert np.array_equal(bare.link_owner, owner[kept]) and bare.link_groups(compute=False) is None
+    again = bare.link_groups()  # computed when asked after all
+    assert (again is None) == (fresh is None) and (fresh is None or np.array_equal(again.starts, fresh.starts))
