@@ -232,13 +232,16 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
             or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] + 2 * added.shape[0]:
         return None
     old_keys = state.edge_owner.astype(np.int64, copy=False) * robot_count + state.edge_other
-    removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
-                                   removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
-    slot = np.searchsorted(old_keys, removed_keys)
-    if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
-        return None
-    kept = np.delete(np.arange(edge_count), slot) if slot.size else np.arange(edge_count)
-    kept_keys = take_rows(old_keys, kept) if slot.size else old_keys
+    if removed.shape[0]:
+        removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
+                                       removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
+        slot = np.searchsorted(old_keys, removed_keys)
+        if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
+            return None
+        kept = np.delete(np.arange(edge_count), slot)
+        kept_keys = take_rows(old_keys, kept)
+    else:  # no link broke (with the guard, every step)
+        kept, kept_keys = np.arange(edge_count), old_keys
     added_keys = np.sort(np.concatenate([added[:, 0].astype(np.int64) * robot_count + added[:, 1],
                                          added[:, 1].astype(np.int64) * robot_count + added[:, 0]]))
     at = np.searchsorted(kept_keys, added_keys)
@@ -432,8 +435,8 @@ def local_views(state: WorldState, config: WorldConfig) -> LocalViews:
         link_age_ticks=state.edge_age_ticks,
         link_confirmed=state.edge_confirmed,
         obstacle_owner=owner,
-        obstacle_center=config.obstacle_centers[obstacle],
-        obstacle_radius=config.obstacle_radii[obstacle],
+        obstacle_center=take_rows(config.obstacle_centers, obstacle),
+        obstacle_radius=take_rows(config.obstacle_radii, obstacle),
         body_owner=state.body_owner,
         body_position=state.body_known_position,
         body_age_ticks=state.body_age_ticks,
