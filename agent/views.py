@@ -100,6 +100,15 @@ class LocalViews:
             self.__dict__["_link_groups"] = cached
         return cached[2]
 
+    def with_link_starts(self, starts: np.ndarray) -> "LocalViews":
+        """These views, their link groups taken from ``starts`` (N + 1,) int64 (robot i's links
+        are rows starts[i]:starts[i + 1]; what ``np.searchsorted(link_owner, arange(N + 1))``
+        gives for owner-sorted links, as a simulator that keeps its edges sorted knows it)
+        instead of checked and searched for; the same groups ``link_groups`` computes."""
+        groups = owner_groups(self.link_owner, self.robot_count, starts)
+        self.__dict__["_link_groups"] = (self.link_owner, self.robot_count, groups)
+        return self
+
     def with_link_rows(self, rows: np.ndarray, with_groups: bool = True) -> "LocalViews":
         """These views with only the links ``rows`` (sorted, distinct) of the link arrays; the
         link groups, if computed here, are carried over (``OwnerGroups.of_rows``) unless
@@ -166,12 +175,15 @@ class OwnerGroups:
 _csr_matvec = None
 
 
-def owner_groups(owner: np.ndarray, robot_count: int) -> OwnerGroups | None:
+def owner_groups(owner: np.ndarray, robot_count: int, starts: np.ndarray | None = None) -> OwnerGroups | None:
     """``OwnerGroups`` of ``owner`` (E,) when it has at least GROUPED_SUM_EDGES edges, is
-    sorted and in 0..robot_count-1 (and scipy is there); else None (``np.bincount``)."""
+    sorted and in 0..robot_count-1 (and scipy is there); else None (``np.bincount``).
+    ``starts``: the groups' starts (N + 1,) int64 when the caller knows them (``owner``
+    sorted and in range: not checked)."""
     global _csr_matvec
-    if owner.shape[0] < GROUPED_SUM_EDGES or owner[0] < 0 or owner[-1] >= robot_count \
-            or not bool((owner[1:] >= owner[:-1]).all()):
+    if owner.shape[0] < GROUPED_SUM_EDGES:
+        return None
+    if starts is None and (owner[0] < 0 or owner[-1] >= robot_count or not bool((owner[1:] >= owner[:-1]).all())):
         return None
     if _csr_matvec is None:
         try:
@@ -184,7 +196,8 @@ def owner_groups(owner: np.ndarray, robot_count: int) -> OwnerGroups | None:
     if _COLUMNS.shape[0] < edges:  # kept from call to call (read only), grown as needed
         _COLUMNS, _ONES = np.arange(2 * edges, dtype=np.int64), np.ones(2 * edges)
         _COLUMNS.flags.writeable = _ONES.flags.writeable = False
-    starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64, copy=False)
+    if starts is None:
+        starts = np.searchsorted(owner, np.arange(robot_count + 1)).astype(np.int64, copy=False)
     return OwnerGroups(starts=starts, columns=_COLUMNS[:edges], ones=_ONES[:edges])
 
 

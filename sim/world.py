@@ -28,7 +28,7 @@ from agent.brain import ControllerSettings, decide
 from agent.control import braking_travel
 from agent.hal import kinematics
 from agent.links import PairTable, initial_pairs, update_links
-from agent.views import LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
+from agent.views import GROUPED_SUM_EDGES, LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,10 @@ class WorldState:
         pair_table: the candidate pairs of the link update (``agent.links.PairTable``), kept
             from tick to tick so the pairs in range are not searched anew every tick; None:
             built at the next step. Not part of what the swarm is (not compared).
+        edge_starts: (``edge_owner``, starts (N + 1,) int64): where each robot's edges start
+            in that ``edge_owner`` array, kept through the edge merge so the views need not
+            search for them (``LocalViews.with_link_starts``); used only while its array is
+            the state's ``edge_owner``. None: searched for. Not compared either.
     """
 
     tick: int
@@ -138,6 +142,7 @@ class WorldState:
     edge_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     body_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     pair_table: PairTable | None = field(default=None, compare=False, repr=False)
+    edge_starts: tuple[np.ndarray, np.ndarray] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -265,9 +270,17 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
             rows[fresh] = new
         return rows
 
+    edge_owner = merged(state.edge_owner, added_owner)
+    starts = None
+    if state.edge_starts is not None and state.edge_starts[0] is state.edge_owner and not removed.shape[0]:
+        # each robot's edges start later by the edges added to the robots before it
+        added_before = np.zeros(robot_count + 1, dtype=np.int64)
+        np.cumsum(np.bincount(added_owner, minlength=robot_count), out=added_before[1:])
+        starts = (edge_owner, state.edge_starts[1] + added_before)
     return dict(
         links=links,
-        edge_owner=merged(state.edge_owner, added_owner),
+        edge_starts=starts,
+        edge_owner=edge_owner,
         edge_other=merged(state.edge_other, added_other),
         edge_known_position=merged(state.edge_known_position, take_rows(position, added_other)),
         edge_known_velocity=merged(state.edge_known_velocity, take_rows(velocity, added_other)),
@@ -428,7 +441,7 @@ def local_views(state: WorldState, config: WorldConfig) -> LocalViews:
     owner, obstacle = perceived_obstacles(
         state.position, config.obstacle_centers, config.obstacle_radii, config.sensing_range
     )
-    return LocalViews(
+    views = LocalViews(
         position=state.position,
         link_owner=state.edge_owner,
         link_position=state.edge_known_position,
@@ -444,6 +457,18 @@ def local_views(state: WorldState, config: WorldConfig) -> LocalViews:
         link_velocity=state.edge_known_velocity,
         body_velocity=state.body_known_velocity,
     )
+    if state.edge_starts is not None and state.edge_starts[0] is state.edge_owner:
+        views.with_link_starts(state.edge_starts[1])
+    return views
+
+
+def edge_starts(state: WorldState) -> tuple[np.ndarray, np.ndarray] | None:
+    """``WorldState.edge_starts`` for the state's edges, searched for (None for too few edges
+    to be summed by groups, ``agent.views.GROUPED_SUM_EDGES``)."""
+    owner = state.edge_owner
+    if owner.shape[0] < GROUPED_SUM_EDGES:
+        return None
+    return owner, np.searchsorted(owner, np.arange(state.position.shape[0] + 1)).astype(np.int64, copy=False)
 
 
 def drive_differential(
@@ -493,6 +518,8 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     """One tick of the whole swarm (pure apart from drawing from ``rng``)."""
     dt = config.settings.tick_s
     state = deliver_states(with_velocities(state), config.packet_loss, rng)
+    if state.edge_starts is None or state.edge_starts[0] is not state.edge_owner:
+        state = replaced(state, edge_starts=edge_starts(state))  # then kept through the merges
     velocity = decide(local_views(state, config), config.settings)
     wheel_commands = None
     speed = norm_rows(velocity)

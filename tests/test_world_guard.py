@@ -230,3 +230,54 @@ def test_delivered_link_knowledge_is_the_row_wise_select(seed, robot_count, pack
     for name, value in expected.items():
         got = getattr(delivered, name)
         assert got.dtype == value.dtype and got.shape == value.shape and got.tobytes() == value.tobytes(), name
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(2, 60), st.booleans(), st.booleans())
+def test_edge_starts_kept_through_merges_are_the_searched_starts(seed, robot_count, removals, seeded):
+    """sim.world: the edge starts a state keeps through ``_merged_edges`` (links added only)
+    are where each robot's edges start in the merged ``edge_owner`` (np.searchsorted), and
+    views built from a state give the link groups ``agent.views.owner_groups`` computes; a
+    merge with removals or of a state without starts keeps none."""
+    from agent.views import owner_groups
+    from sim.world import _merged_edges, edge_starts
+
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, 2.0 * np.sqrt(robot_count), size=(robot_count, 2))
+    state = initial_state(positions, np.zeros(robot_count), comm_range=4.0)
+    starts = (state.edge_owner, np.searchsorted(state.edge_owner, np.arange(robot_count + 1)).astype(np.int64))
+    state = state.__class__(**{**state.__dict__, "edge_starts": starts if seeded else None})
+    links = {tuple(pair) for pair in state.links.tolist()}
+    removed = sorted(pair for pair in links if removals and rng.random() < 0.2)
+    candidates = [(i, j) for i in range(robot_count) for j in range(i + 1, robot_count) if (i, j) not in links]
+    added = sorted(pair for pair in candidates if rng.random() < rng.choice([0.02, 0.3, 1.0]))
+    new_links = np.array(sorted((links - set(removed)) | set(added)), dtype=np.intp).reshape(-1, 2)
+    as_array = lambda pairs: np.array(pairs, dtype=np.intp).reshape(-1, 2)  # noqa: E731
+    merged = _merged_edges(state, new_links, as_array(removed), as_array(added))
+    expected = np.searchsorted(merged.edge_owner, np.arange(robot_count + 1))
+    if seeded and not removed:
+        owner, kept = merged.edge_starts
+        assert owner is merged.edge_owner and kept.dtype == np.int64 and np.array_equal(kept, expected)
+    else:
+        assert merged.edge_starts is None
+    merged = merged.__class__(**{**merged.__dict__, "edge_starts": edge_starts(merged)})
+    views = local_views(merged, _config())
+    groups, fresh = views.link_groups(compute=False), owner_groups(merged.edge_owner, robot_count)
+    assert (groups is None) == (fresh is None)
+    assert fresh is None or (np.array_equal(groups.starts, fresh.starts) and groups.starts.dtype == fresh.starts.dtype)
+
+
+def test_a_guarded_run_keeps_its_edge_starts_from_step_to_step():
+    """sim.world.transition: with many links the starts are searched once and then carried
+    through every merge (the chain unbroken), equal to the searched ones at every step."""
+    rng = np.random.default_rng(3)
+    positions = rng.uniform(0, 12.0, size=(120, 2))
+    world = World(_config(packet_loss=0.1), positions, np.zeros(120), seed=2)
+    owners = []
+    for _ in range(30):
+        world.step()
+        s = world.state
+        assert s.edge_starts is not None and s.edge_starts[0] is s.edge_owner
+        assert np.array_equal(s.edge_starts[1], np.searchsorted(s.edge_owner, np.arange(121)))
+        owners.append(s.edge_starts[0].shape[0])
+    assert owners[-1] > owners[0] and owners[0] >= 512  # links were added, and groups sum them
