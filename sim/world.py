@@ -410,11 +410,13 @@ def perceived_obstacles(
     if not np.isfinite(sensing_range):
         n, m = position.shape[0], radii.shape[0]
         return np.repeat(np.arange(n, dtype=np.intp), m), np.tile(np.arange(m, dtype=np.intp), n)
-    across = position[:, 0, None] - centers[None, :, 0]
-    along = position[:, 1, None] - centers[None, :, 1]
-    distance = np.sqrt(across * across + along * along) - radii[None, :]  # (N, M), as np.linalg.norm
-    # np.nonzero(distance < sensing_range), row by row, from the flat indices
-    flat = (distance < sensing_range).ravel().nonzero()[0]
+    # (M, N): a few obstacles by many robots, so numpy's loops run along the robots (an (N, M)
+    # broadcast runs M-long inner loops, about ten times as slow); the same values
+    across = position[:, 0][None, :] - centers[:, 0, None]
+    along = position[:, 1][None, :] - centers[:, 1, None]
+    distance = np.sqrt(across * across + along * along) - radii[:, None]  # as np.linalg.norm
+    # np.nonzero(distance.T < sensing_range), robot by robot, from the flat indices of (N, M)
+    flat = (distance < sensing_range).T.ravel().nonzero()[0]
     owner = flat // radii.shape[0]
     return owner, flat - owner * radii.shape[0]
 

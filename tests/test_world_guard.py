@@ -281,3 +281,29 @@ def test_a_guarded_run_keeps_its_edge_starts_from_step_to_step():
         assert np.array_equal(s.edge_starts[1], np.searchsorted(s.edge_owner, np.arange(121)))
         owners.append(s.edge_starts[0].shape[0])
     assert owners[-1] > owners[0] and owners[0] >= 512  # links were added, and groups sum them
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 60), st.integers(0, 8), st.sampled_from([0.5, 3.0, math.inf]))
+def test_perceived_obstacles_are_the_robot_by_obstacle_distances_below_the_range(seed, robots, obstacles, sensing):
+    """sim.world.perceived_obstacles (distances laid out obstacle by robot): the (owner,
+    obstacle) pairs, robot by robot, of np.nonzero on the (N, M) distances minus radii."""
+    from sim.world import perceived_obstacles
+
+    rng = np.random.default_rng(seed)
+    position = rng.uniform(-5, 5, size=(robots, 2))
+    centers, radii = rng.uniform(-5, 5, size=(obstacles, 2)), rng.uniform(0, 2, size=obstacles)
+    if robots and obstacles:  # a robot exactly at the range from an obstacle's surface
+        position[0] = centers[0] + np.array([radii[0] + (sensing if math.isfinite(sensing) else 1.0), 0.0])
+    owner, obstacle = perceived_obstacles(position, centers, radii, sensing)
+    if not obstacles:
+        assert owner.size == obstacle.size == 0
+        return
+    if not math.isfinite(sensing):
+        expected = np.nonzero(np.ones((robots, obstacles), dtype=bool))
+    else:
+        across = position[:, 0, None] - centers[None, :, 0]
+        along = position[:, 1, None] - centers[None, :, 1]
+        expected = np.nonzero(np.sqrt(across * across + along * along) - radii[None, :] < sensing)
+    assert np.array_equal(owner, expected[0]) and np.array_equal(obstacle, expected[1])
+    assert owner.dtype.kind == obstacle.dtype.kind == "i"
