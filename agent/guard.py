@@ -484,7 +484,7 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     # A sideways step makes no progress by itself: take it (right first) only when nothing
     # else moves a blocked robot forward.
     stuck = blocked & (best_progress <= 1e-3 * length)
-    for side in (copies - 2, copies - 1):
+    for side in (copies - 2, copies - 1) if stuck.any() else ():
         moves = stuck & feasible[side] & (_norm(moved[side] - start) > 1e-2 * length)
         best = np.where(moves[:, None], moved[side], best)
         stuck &= ~moves
