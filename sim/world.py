@@ -28,7 +28,7 @@ from agent.brain import ControllerSettings, decide
 from agent.control import braking_travel
 from agent.hal import kinematics
 from agent.links import PairTable, initial_pairs, update_links
-from agent.views import LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
+from agent.views import GROUPED_SUM_EDGES, LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,10 @@ class WorldState:
         pair_table: the candidate pairs of the link update (``agent.links.PairTable``), kept
             from tick to tick so the pairs in range are not searched anew every tick; None:
             built at the next step. Not part of what the swarm is (not compared).
+        edge_starts: (``edge_owner``, starts (N + 1,) int64): where each robot's edges start
+            in that ``edge_owner`` array, kept through the edge merge so the views need not
+            search for them (``LocalViews.with_link_starts``); used only while its array is
+            the state's ``edge_owner``. None: searched for. Not compared either.
     """
 
     tick: int
@@ -138,6 +142,7 @@ class WorldState:
     edge_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     body_known_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     pair_table: PairTable | None = field(default=None, compare=False, repr=False)
+    edge_starts: tuple[np.ndarray, np.ndarray] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -232,13 +237,16 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
             or 2 * links.shape[0] != edge_count - 2 * removed.shape[0] + 2 * added.shape[0]:
         return None
     old_keys = state.edge_owner.astype(np.int64, copy=False) * robot_count + state.edge_other
-    removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
-                                   removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
-    slot = np.searchsorted(old_keys, removed_keys)
-    if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
-        return None
-    kept = np.delete(np.arange(edge_count), slot) if slot.size else np.arange(edge_count)
-    kept_keys = take_rows(old_keys, kept) if slot.size else old_keys
+    if removed.shape[0]:
+        removed_keys = np.concatenate([removed[:, 0].astype(np.int64) * robot_count + removed[:, 1],
+                                       removed[:, 1].astype(np.int64) * robot_count + removed[:, 0]])
+        slot = np.searchsorted(old_keys, removed_keys)
+        if np.any(slot >= edge_count) or np.any(take_rows(old_keys, np.minimum(slot, edge_count - 1)) != removed_keys):
+            return None
+        kept = np.delete(np.arange(edge_count), slot)
+        kept_keys = take_rows(old_keys, kept)
+    else:  # no link broke (with the guard, every step)
+        kept, kept_keys = np.arange(edge_count), old_keys
     added_keys = np.sort(np.concatenate([added[:, 0].astype(np.int64) * robot_count + added[:, 1],
                                          added[:, 1].astype(np.int64) * robot_count + added[:, 0]]))
     at = np.searchsorted(kept_keys, added_keys)
@@ -262,9 +270,17 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
             rows[fresh] = new
         return rows
 
+    edge_owner = merged(state.edge_owner, added_owner)
+    starts = None
+    if state.edge_starts is not None and state.edge_starts[0] is state.edge_owner and not removed.shape[0]:
+        # each robot's edges start later by the edges added to the robots before it
+        added_before = np.zeros(robot_count + 1, dtype=np.int64)
+        np.cumsum(np.bincount(added_owner, minlength=robot_count), out=added_before[1:])
+        starts = (edge_owner, state.edge_starts[1] + added_before)
     return dict(
         links=links,
-        edge_owner=merged(state.edge_owner, added_owner),
+        edge_starts=starts,
+        edge_owner=edge_owner,
         edge_other=merged(state.edge_other, added_other),
         edge_known_position=merged(state.edge_known_position, take_rows(position, added_other)),
         edge_known_velocity=merged(state.edge_known_velocity, take_rows(velocity, added_other)),
@@ -394,11 +410,13 @@ def perceived_obstacles(
     if not np.isfinite(sensing_range):
         n, m = position.shape[0], radii.shape[0]
         return np.repeat(np.arange(n, dtype=np.intp), m), np.tile(np.arange(m, dtype=np.intp), n)
-    across = position[:, 0, None] - centers[None, :, 0]
-    along = position[:, 1, None] - centers[None, :, 1]
-    distance = np.sqrt(across * across + along * along) - radii[None, :]  # (N, M), as np.linalg.norm
-    # np.nonzero(distance < sensing_range), row by row, from the flat indices
-    flat = (distance < sensing_range).ravel().nonzero()[0]
+    # (M, N): a few obstacles by many robots, so numpy's loops run along the robots (an (N, M)
+    # broadcast runs M-long inner loops, about ten times as slow); the same values
+    across = position[:, 0][None, :] - centers[:, 0, None]
+    along = position[:, 1][None, :] - centers[:, 1, None]
+    distance = np.sqrt(across * across + along * along) - radii[:, None]  # as np.linalg.norm
+    # np.nonzero(distance.T < sensing_range), robot by robot, from the flat indices of (N, M)
+    flat = (distance < sensing_range).T.ravel().nonzero()[0]
     owner = flat // radii.shape[0]
     return owner, flat - owner * radii.shape[0]
 
@@ -425,15 +443,15 @@ def local_views(state: WorldState, config: WorldConfig) -> LocalViews:
     owner, obstacle = perceived_obstacles(
         state.position, config.obstacle_centers, config.obstacle_radii, config.sensing_range
     )
-    return LocalViews(
+    views = LocalViews(
         position=state.position,
         link_owner=state.edge_owner,
         link_position=state.edge_known_position,
         link_age_ticks=state.edge_age_ticks,
         link_confirmed=state.edge_confirmed,
         obstacle_owner=owner,
-        obstacle_center=config.obstacle_centers[obstacle],
-        obstacle_radius=config.obstacle_radii[obstacle],
+        obstacle_center=take_rows(config.obstacle_centers, obstacle),
+        obstacle_radius=take_rows(config.obstacle_radii, obstacle),
         body_owner=state.body_owner,
         body_position=state.body_known_position,
         body_age_ticks=state.body_age_ticks,
@@ -441,6 +459,18 @@ def local_views(state: WorldState, config: WorldConfig) -> LocalViews:
         link_velocity=state.edge_known_velocity,
         body_velocity=state.body_known_velocity,
     )
+    if state.edge_starts is not None and state.edge_starts[0] is state.edge_owner:
+        views.with_link_starts(state.edge_starts[1])
+    return views
+
+
+def edge_starts(state: WorldState) -> tuple[np.ndarray, np.ndarray] | None:
+    """``WorldState.edge_starts`` for the state's edges, searched for (None for too few edges
+    to be summed by groups, ``agent.views.GROUPED_SUM_EDGES``)."""
+    owner = state.edge_owner
+    if owner.shape[0] < GROUPED_SUM_EDGES:
+        return None
+    return owner, np.searchsorted(owner, np.arange(state.position.shape[0] + 1)).astype(np.int64, copy=False)
 
 
 def drive_differential(
@@ -490,6 +520,8 @@ def transition(state: WorldState, config: WorldConfig, rng: np.random.Generator)
     """One tick of the whole swarm (pure apart from drawing from ``rng``)."""
     dt = config.settings.tick_s
     state = deliver_states(with_velocities(state), config.packet_loss, rng)
+    if state.edge_starts is None or state.edge_starts[0] is not state.edge_owner:
+        state = replaced(state, edge_starts=edge_starts(state))  # then kept through the merges
     velocity = decide(local_views(state, config), config.settings)
     wheel_commands = None
     speed = norm_rows(velocity)
