@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -252,3 +253,30 @@ def test_agents_with_states_on_tcp_alone_keep_links_under_kernel_loss(tmp_path, 
     assert row["udp_bytes_in"] == 0 and row["tcp_bytes_in"] > 0, row  # one TCP link per pair, nothing else
     assert row["kernel_dropped"] > 0, row
     assert row["connected_throughout"] is True and row["converged"], row
+
+
+# ------------------------------------------------------------- real agents, a partition
+
+@requires_netns
+def test_agents_cut_in_two_for_ten_seconds_find_each_other_again_after_the_heal(tmp_path, record_property):
+    # {r1..r4} | {r5..r9} at the kernel from robot time 2 s for 10 s: r4 and r5 declare each
+    # other dead (dead_after 2 s) and each group meets on its own, about 5-6 m from the other
+    # (r = 4.05 m). After the heal only the rejoin pull (agent.runtime: a lost neighbour heard
+    # again out of link range) brings them together: without it, one run of two did not meet
+    # within 40 s and the other took 34.5 s; with it 16.1-17.4 s (docs/reliability.md).
+    ids = list(load_scenario(AGENT_SCENARIO).ids())
+    with netns.NetnsLab([*ids, "mon"]) as lab:
+        with SwarmRun(tmp_path, AGENT_SCENARIO, lab=lab, duration_s=40.0, startup_s=8.0) as run:
+            run.start()
+            run.wait_robot_time(2.0, 60)
+            lab.partition([ids[:4], ids[4:]])  # the monitor (in no group) hears everyone
+            time.sleep(10.0)
+            lab.heal()
+            row = run.summary(run.wait_result(timeout_s=100))
+            rejoins = {robot: [e["neighbour"] for e in run.events(robot, "rejoined")] for robot in ("r4", "r5")}
+            run.stop_all()
+    print(json.dumps({**row, "rejoined": rejoins}))
+    record_property("netns_partition", json.dumps(row))
+    assert row["links_broken"] == 0 and row["obstacle_hits"] == 0 and row["collisions"] == 0, row
+    assert rejoins == {"r4": ["r5"], "r5": ["r4"]}, rejoins
+    assert row["converged"], row
