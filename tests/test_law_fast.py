@@ -64,7 +64,7 @@ def test_one_per_cell_keeps_one_neighbour_per_cell_of_each_robot():
     owner = np.array([0, 0, 0, 0, 1, 1])
     points = np.array([[0.0, 0.0], [0.003, 0.002], [0.5, 0.0], [0.004, 0.001], [0.0, 0.0], [0.5, 0.0]])
     keep = fast.one_per_cell(owner, points, 0.01)
-    assert keep.tolist() in ([0, 2, 4, 5], [1, 2, 4, 5], [2, 3, 4, 5])  # robot 0's three at the origin count once
+    assert keep.tolist() == [0, 2, 4, 5]  # robot 0's three at the origin count once: its first listed stays
     assert fast.one_per_cell(owner[[0, 2, 4, 5]], points[[0, 2, 4, 5]], 0.01) is None
     assert fast.one_per_cell(owner[:1], points[:1], 0.01) is None
 
