@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import guard, laws
-from agent.control import brake, braking_travel
-from agent.views import LocalViews
+from agent.control import brake, braking_travel, cap_speed
+from agent.views import LocalViews, norm_rows
 
 
 @dataclass(frozen=True)
@@ -86,14 +86,12 @@ def rejoin_velocity(position: np.ndarray, velocity: np.ndarray, toward: np.ndarr
     dead, heard again out of link range): nothing in the law pulls toward a robot it has no
     link to, and two groups that met apart stay apart (``agent.runtime``)."""
     offset = toward - position
-    distance = np.hypot(offset[:, 0], offset[:, 1])
+    distance = norm_rows(offset)
     pulled = np.isfinite(distance) & (distance > 0)
     if not pulled.any():
         return velocity
     result = velocity.copy()
-    wanted = velocity[pulled] + max_speed * offset[pulled] / distance[pulled, None]
-    speed = np.hypot(wanted[:, 0], wanted[:, 1])
-    result[pulled] = wanted * np.minimum(1.0, max_speed / np.maximum(speed, 1e-300))[:, None]
+    result[pulled] = cap_speed(velocity[pulled] + max_speed * offset[pulled] / distance[pulled, None], max_speed)
     return result
 
 
@@ -116,8 +114,7 @@ def decide(views: LocalViews, settings: ControllerSettings, rejoin_toward: np.nd
     velocity = laws.law_velocity(settings.law, views, inputs)
     if settings.guard:
         if rejoin_toward is not None:
-            velocity = rejoin_velocity(views.position, velocity, np.asarray(rejoin_toward, dtype=float).reshape(-1, 2),
-                                       settings.max_speed)
+            velocity = rejoin_velocity(views.position, velocity, rejoin_toward, settings.max_speed)
         velocity = guard.limit_velocity(views, velocity, settings)
     return velocity
 

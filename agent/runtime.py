@@ -156,8 +156,8 @@ class AgentRuntime:
         carry a larger one, so its seq may start from 0 again."""
         self.moved = False
         self.peers = PeerWatch(self.logger)
-        self.lost: dict[str, float] = {}
-        """Neighbours declared dead while linked, not linked again yet -> when [wall s]."""
+        self.lost: set[str] = set()
+        """Neighbours declared dead while linked, not linked again yet."""
         self._rejoining: str | None = None
         self._rejoin_max_age_ticks = 2 * config.beacon_every_ticks + 2
         self.death = DeathWatch(config.dead_after_s, self.logger)
@@ -342,7 +342,7 @@ class AgentRuntime:
         self.stats.dead_declared += len(newly_dead)
         if newly_dead:
             self.links = frozenset(j for j in self.links if j not in newly_dead)
-            self.lost.update({j: now_s for j in newly_dead})
+            self.lost |= newly_dead
         return newly_dead
 
     def _rejoin_target(self, tick: int, position: np.ndarray, states: States) -> np.ndarray | None:
@@ -350,8 +350,8 @@ class AgentRuntime:
         neighbour (declared dead while linked) that is alive again (a state accepted since)
         and was heard within two beacon periods, or None. A lost neighbour linked again is
         forgotten (``rejoined``); ``rejoin`` is logged when the one pulled toward changes."""
-        for j in sorted(j for j in self.lost if j in self.links):
-            del self.lost[j]
+        for j in sorted(self.lost & self.links):
+            self.lost.discard(j)
             log_event(self.logger, logging.INFO, "rejoined", tick=tick, neighbour=j)
         distances = {j: float(np.linalg.norm(np.asarray(states[j][0].pos) - position)) for j in self.lost
                      if j in states and j not in self.death.dead

@@ -569,7 +569,7 @@ def test_a_lost_neighbour_heard_again_out_of_range_is_pulled_back_in_and_linked_
     while "b" not in runtime.death.dead:
         steps(runtime, clock, [tick])
         tick += 1
-    assert runtime.lost.keys() == {"b"} and runtime.links == frozenset()
+    assert runtime.lost == {"b"} and runtime.links == frozenset()
     start = hal.read().x_m
     far = start + 6.0
     transport.on_wait = lambda t: transport.put("b", t, (far, 0.0), ())
@@ -577,7 +577,7 @@ def test_a_lost_neighbour_heard_again_out_of_range_is_pulled_back_in_and_linked_
     linked_at = next(r.tick for r in reports if "b" in r.links)
     assert hal.read().x_m > start + 1.5  # it went toward b ...
     assert far - hal.read().x_m < 4.0  # ... into link range, and the link formed
-    assert runtime.lost == {}
+    assert runtime.lost == set()
     events = [e for e in log_lines() if e["event"] in ("rejoin", "rejoined")]
     assert [e["event"] for e in events] == ["rejoin", "rejoined"]
     assert events[0]["neighbour"] == "b" and events[0]["distance_m"] > 5.0 and events[1]["tick"] == linked_at
