@@ -48,6 +48,7 @@ import hashlib
 import hmac
 import os
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -252,6 +253,24 @@ class Trust:
         if key is None:
             return None
         return msgpack.packb([self.identity.id, body, mac_for_pair(key, key_expr, body)], use_bin_type=True)
+
+    def pair_sealer(self, key_expr: str, body: bytes) -> Callable[[str], bytes | None]:
+        """``seal_for`` of one ``body`` on ``key_expr`` for many robots: a function of the
+        robot id giving the same bytes as ``seal_for(robot_id, key_expr, body)``, with the
+        signed bytes and the envelope's head (everything before the MAC) made once. The
+        sender's per-peer work is then one keyed BLAKE2b and one concatenation."""
+        if self.identity is None or self.identity.role != "robot" or self.roster is None:
+            return lambda robot_id: None
+        signed = signed_bytes(key_expr, body)
+        head = msgpack.packb([self.identity.id, body, bytes(PAIR_MAC_BYTES)], use_bin_type=True)[:-PAIR_MAC_BYTES]
+
+        def sealed_for(robot_id: str) -> bytes | None:
+            key = self.pair_key(robot_id)
+            if key is None:
+                return None
+            return head + hashlib.blake2b(signed, key=key, digest_size=PAIR_MAC_BYTES).digest()
+
+        return sealed_for
 
     def knows_robot(self, robot_id: str) -> bool:
         """``robot_id`` may speak (always, in insecure mode)."""

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent.errors import InputError
 from agent.estop import EstopLatch, latch_reply, parse_latch_reply
@@ -151,6 +153,25 @@ def test_a_pair_mac_is_made_and_checked_by_its_two_robots_only(tmp_path):
     assert trusts["r2"].open(estop_key("s"), stop_with_mac, operator=True, pair_mac=True) == "bad_signature"
     decoder = StateDecoder(trust=trusts["r2"])
     assert decoder.decode("r1", for_r2, key, pair_mac=True) is not None and decoder.accepted == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(body=st.binary(max_size=1500), key_robot=st.sampled_from(["r1", "r2"]), swarm=st.sampled_from(["s", "swarm-9"]))
+def test_a_pair_sealer_seals_as_seal_for_does(pair_fleet, body: bytes, key_robot: str, swarm: str):
+    trusts = pair_fleet
+    key = state_key(swarm, key_robot)
+    for sender, receivers in (("r1", ["r2", "r3", "ghost", "r1"]), ("r2", ["r1", "r3"])):
+        sealed_for = trusts[sender].pair_sealer(key, body)
+        assert [sealed_for(r) for r in receivers] == [trusts[sender].seal_for(r, key, body) for r in receivers]
+    assert trusts["operator"].pair_sealer(key, body)("r2") is None  # an operator has no pair keys
+    assert Trust.insecure().pair_sealer(key, body)("r2") is None
+
+
+@pytest.fixture(scope="module")
+def pair_fleet(tmp_path_factory):
+    made = make_fleet(tmp_path_factory.mktemp("keys"), ["r1", "r2", "r3"], ["operator"])
+    roster = load_roster(made.roster)
+    return {name: Trust(load_key(made.key(name)), roster) for name in ("r1", "r2", "r3", "operator")}
 
 
 @pytest.mark.parametrize("make, reason", [

@@ -35,6 +35,12 @@ def test_a_frame_round_trips(swarm: str, robot: str, beacon: bool, payload: byte
     assert (frame.swarm, frame.robot_id, frame.beacon, frame.payload) == (swarm, robot, beacon, payload)
 
 
+@given(swarm=names, robot=names, beacon=st.booleans(), payload=st.binary(max_size=2048))
+def test_a_frame_is_its_header_then_the_payload(swarm: str, robot: str, beacon: bool, payload: bytes) -> None:
+    # publish_state makes the header once and appends each peer's envelope to it
+    assert encode_frame(swarm, robot, beacon, b"") + payload == encode_frame(swarm, robot, beacon, payload)
+
+
 @given(st.binary(max_size=600))
 def test_decoding_any_bytes_never_raises(data: bytes) -> None:
     frame = decode_frame(data)

@@ -120,7 +120,8 @@ class Frame:
 
 def encode_frame(swarm: str, robot_id: str, beacon: bool, payload: bytes, estop: bool = False) -> bytes:
     """The datagram carrying ``payload`` (an envelope) for ``robot_id`` of ``swarm`` (with
-    ``estop``: an e-stop message, ``robot_id`` naming its sender)."""
+    ``estop``: an e-stop message, ``robot_id`` naming its sender). The payload's bytes end
+    the frame as they are: ``encode_frame(..., b"") + payload`` is the same frame."""
     swarm_bytes, robot_bytes = swarm.encode("ascii"), robot_id.encode("ascii")
     if len(swarm_bytes) > MAX_CHUNK_BYTES or len(robot_bytes) > MAX_CHUNK_BYTES:
         raise ValueError(f"swarm and robot id must be at most {MAX_CHUNK_BYTES} bytes")

@@ -217,6 +217,9 @@ class Transport(_LatchQueries, TransportBase):
             reliability=zenoh.Reliability.RELIABLE,
         )
         self._entities += [self._state_publisher, self._beacon_publisher, self._truth_publisher]
+        self._state_heard, self._beacon_heard, self._truth_heard = (
+            Heard(publisher, self._entities) for publisher in
+            (self._state_publisher, self._beacon_publisher, self._truth_publisher))
         # Every latched robot answers "latched since, by" here (agent.estop).
         self._entities.append(session.declare_queryable(estop_latch_key(self.swarm), self._on_latch_query,
                                                         allowed_origin=zenoh.Locality.REMOTE))
@@ -344,17 +347,19 @@ class Transport(_LatchQueries, TransportBase):
             return signed[0]
 
         if self._datagrams is not None:  # a beacon to every peer, a state to those it is sent to
+            header, seal_for = encode_frame(self.swarm, message.id, beacon, b""), self.trust.pair_sealer(key, body)
+
             def personal(robot_id: str) -> bytes | None:  # a pair MAC for a robot we know: no signature to wait for
-                sealed = self.trust.seal_for(robot_id, key, body)
-                return None if sealed is None else encode_frame(self.swarm, message.id, beacon, sealed)
+                sealed = seal_for(robot_id)
+                return None if sealed is None else header + sealed
 
             self._datagrams.send(lambda: encode_frame(self.swarm, message.id, beacon, payload()),
                                  None if beacon else self.sending_to, personal)
         # On Zenoh too, signed, for the monitor and tools (and, without datagrams, for every
         # robot): only if some subscriber matches, so nobody listening costs no signature.
-        if _heard(self._state_publisher):
+        if self._state_heard.now:
             self._state_publisher.put(payload())
-        if beacon and _heard(self._beacon_publisher):
+        if beacon and self._beacon_heard.now:
             self._beacon_publisher.put(payload())
 
     def publish_truth(self, message: TruthMessage) -> None:
@@ -362,7 +367,7 @@ class Transport(_LatchQueries, TransportBase):
         if self._truth_publisher is None:
             raise RuntimeError("transport is not open or has no robot id")
         self._check_publishable("truth", message.id)
-        if _heard(self._truth_publisher):  # the monitor's; nobody listening costs no signature
+        if self._truth_heard.now:  # the monitor's; nobody listening costs no signature
             self._truth_publisher.put(self._seal(truth_key(self.swarm, message.id), encode_truth(message)))
 
     def publish_estop(self, reset: bool = False, sender: str | None = None) -> None:
@@ -495,13 +500,25 @@ class Transport(_LatchQueries, TransportBase):
             self._count_callback_error()
 
 
-def _heard(publisher: zenoh.Publisher) -> bool:
-    """Some subscriber matches ``publisher``'s key now (Zenoh's matching status; a subscriber
-    it does not know of yet would not be routed to either). True if that cannot be told."""
-    try:
-        return bool(publisher.matching_status.matching)
-    except Exception:
-        return True
+class Heard:
+    """Whether some subscriber matches a publisher's key (Zenoh's matching status; a
+    subscriber it does not know of yet would not be routed to either), kept up to date by a
+    matching listener, so a publish asks a Python attribute, not Zenoh (asking Zenoh took
+    50 us a call in the agent, three calls a tick). True if that cannot be told."""
+
+    def __init__(self, publisher: zenoh.Publisher, entities: list[Any]) -> None:
+        self.now = True
+        try:
+            entities.append(publisher.declare_matching_listener(self._changed))
+            self.now = bool(publisher.matching_status.matching)  # after the listener: no change missed
+        except Exception:
+            self.now = True
+
+    def _changed(self, status: zenoh.MatchingStatus) -> None:  # a Zenoh thread
+        try:
+            self.now = bool(status.matching)
+        except Exception:
+            self.now = True
 
 
 def declare_observer_subscribers(
