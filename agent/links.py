@@ -14,7 +14,7 @@ Psi_ij = d_ij + beta_i + beta_j < r holds from the link's first tick (with beta 
 Pure functions: the simulator keeps links as an (E, 2) array of index pairs (i < j); an
 agent keeps a set of neighbour ids. Both decide with ``link_kept``. The simulator's update
 (``update_links``) takes its candidate pairs from a ``PairTable`` it keeps from tick to tick
-(every pair within r + r/4, rebuilt once a robot has moved 0.45 of that skin) instead of a
+(every pair within r + 0.4 r, rebuilt once a robot has moved 0.45 of that skin) instead of a
 KD-tree query every tick; ``update_pairs`` is the same rule with a fresh query.
 """
 from __future__ import annotations
@@ -135,9 +135,11 @@ class LinkUpdate:
 
 
 #: The simulator's pair table reaches this fraction of r beyond r: it is rebuilt (one KD-tree)
-#: once a robot has moved TABLE_REBUILD of that since the last build (every 5 ticks or more at
-#: 1 m/s, 0.1 s ticks, r = 4 m).
-TABLE_SKIN_FRACTION = 0.25
+#: once a robot has moved TABLE_REBUILD of that since the last build (every 8 ticks or more at
+#: 1 m/s, 0.1 s ticks, r = 4 m). A wider skin means fewer rebuilds but more pairs to measure
+#: every tick: 0.4 was the fastest at 99, 1000 and 10 000 robots of bench/sim_scale.py (0.25:
+#: 20-25 % more time in the link update; 0.5 about the same at 1000, slower at 10 000).
+TABLE_SKIN_FRACTION = 0.4
 #: ... a little under half the skin, so round-off in the distances never matters.
 TABLE_REBUILD = 0.45
 
