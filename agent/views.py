@@ -109,12 +109,16 @@ class LocalViews:
         self.__dict__["_link_groups"] = (self.link_owner, self.robot_count, groups)
         return self
 
-    def with_link_rows(self, rows: np.ndarray, with_groups: bool = True) -> "LocalViews":
+    def with_link_rows(self, rows: np.ndarray, with_groups: bool = True,
+                       owners_and_positions_only: bool = False) -> "LocalViews":
         """These views with only the links ``rows`` (sorted, distinct) of the link arrays; the
         link groups, if computed here, are carried over (``OwnerGroups.of_rows``) unless
-        ``with_groups`` is False (a caller that sums nothing over the links)."""
+        ``with_groups`` is False (a caller that sums nothing over the links).
+        ``owners_and_positions_only``: the links' ages, handshake flags and velocities are left
+        out (None: fresh, confirmed, unknown), for a caller that reads only where the
+        neighbours are (the fast law's potential; their copies cost ~25 us at 12 000 links)."""
         def pick(values: np.ndarray | None) -> np.ndarray | None:
-            return None if values is None else take_rows(values, rows)
+            return None if values is None or owners_and_positions_only else take_rows(values, rows)
 
         owner = take_rows(self.link_owner, rows)
         views = replaced(self, link_owner=owner, link_position=take_rows(self.link_position, rows),
@@ -294,8 +298,8 @@ def divide_rows(vectors: np.ndarray, divisor: np.ndarray) -> np.ndarray:
 def dot_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """``np.einsum("ij,ij->i", first, second)`` for (E, 2) arrays: row-wise dot products
     (einsum sums into a zero, so a product sum of -0 is +0: the trailing + 0.0)."""
-    result = first[:, 0] * second[:, 0]
-    result += first[:, 1] * second[:, 1]
+    products = first * second
+    result = products[:, 0] + products[:, 1]
     result += 0.0
     return result
 
@@ -303,14 +307,17 @@ def dot_rows(first: np.ndarray, second: np.ndarray) -> np.ndarray:
 def squared_norm_rows(vectors: np.ndarray) -> np.ndarray:
     """``dot_rows(vectors, vectors)``: squared row lengths of an (E, 2) array (a sum of two
     squares is never -0, so einsum's zero start changes nothing here)."""
-    result = vectors[:, 0] * vectors[:, 0]
-    result += vectors[:, 1] * vectors[:, 1]
-    return result
+    squares = vectors * vectors
+    return squares[:, 0] + squares[:, 1]
 
 
 def norm_rows(vectors: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(vectors, axis=1)`` for an (E, 2) array: row lengths."""
-    return np.sqrt(vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1])
+    """``np.linalg.norm(vectors, axis=1)`` for an (E, 2) array: row lengths (the squares of
+    both columns in one multiplication, then their sum and its root in place: one numpy call
+    fewer than squaring column by column)."""
+    squares = vectors * vectors
+    length = squares[:, 0] + squares[:, 1]
+    return np.sqrt(length, out=length) if length.dtype == np.float64 else np.sqrt(length)
 
 
 def segment_sum(owner: np.ndarray, values: np.ndarray, robot_count: int,

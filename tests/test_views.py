@@ -97,7 +97,7 @@ def test_views_from_states_equal_hand_built_views(with_bodies):
 def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
     """agent.views's row helpers are faster spellings of numpy expressions: bit for bit the
     same values (zeros, signs and all)."""
-    from agent.views import dot_rows, norm_rows, scale_rows, take_rows, where_rows
+    from agent.views import dot_rows, norm_rows, scale_rows, squared_norm_rows, take_rows, where_rows
 
     rng = np.random.default_rng(seed)
     first = rng.normal(size=(rows, 2)) * 10.0 ** exponent
@@ -109,6 +109,13 @@ def test_row_helpers_give_exactly_the_plain_numpy_values(seed, rows, exponent):
     same = lambda a, b: a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()  # noqa: E731
     assert same(dot_rows(first, second), np.einsum("ij,ij->i", first, second))
     assert same(norm_rows(first), np.linalg.norm(first, axis=1))
+    assert same(squared_norm_rows(first), np.einsum("ij,ij->i", first, first))
+    signed = -first  # products of -0 and +0 (einsum's zero start turns a -0 sum into +0)
+    assert same(dot_rows(signed, first), np.einsum("ij,ij->i", signed, first))
+    wide = rng.normal(size=(rows, 4)) * 10.0 ** exponent  # columns of a wider array: strided rows
+    assert same(norm_rows(wide[:, 1:3]), np.linalg.norm(wide[:, 1:3], axis=1))
+    assert same(dot_rows(wide[:, ::2], second), np.einsum("ij,ij->i", wide[:, ::2], second))
+    assert same(squared_norm_rows(wide[:, 2:]), np.einsum("ij,ij->i", wide[:, 2:], wide[:, 2:]))
     assert same(scale_rows(factor, first), factor[:, None] * first)
     assert same(where_rows(mask, first, second), np.where(mask[:, None], first, second))
     assert same(where_rows(mask, first, 0.0), np.where(mask[:, None], first, 0.0))
@@ -248,6 +255,19 @@ def test_groups_of_kept_rows_are_the_groups_of_their_owners(seed, robots, share)
     assert np.array_equal(fewer.link_owner, owner[kept]) and np.array_equal(fewer.link_position, views.link_position[kept])
     groups = fewer.link_groups(compute=False)  # carried over, not recomputed
     assert (groups is None) == (fresh is None) and (fresh is None or np.array_equal(groups.starts, fresh.starts))
+    full = LocalViews(position=views.position, link_owner=owner, link_position=views.link_position,
+                      link_age_ticks=rng.integers(0, 3, owner.size), link_confirmed=rng.random(owner.size) < 0.5,
+                      link_velocity=rng.normal(size=(owner.size, 2)))
+    full.link_groups()
+    lean = full.with_link_rows(kept, owners_and_positions_only=True)  # the fast law's kept links
+    assert np.array_equal(lean.link_owner, owner[kept]) and np.array_equal(lean.link_position, full.link_position[kept])
+    assert lean.link_age_ticks is None and lean.link_confirmed is None and lean.link_velocity is None
+    kept_groups = lean.link_groups(compute=False)
+    assert (kept_groups is None) == (fresh is None) and (fresh is None or np.array_equal(kept_groups.starts, fresh.starts))
+    every = full.with_link_rows(kept)
+    assert np.array_equal(every.link_age_ticks, full.link_age_ticks[kept])
+    assert np.array_equal(every.link_confirmed, full.link_confirmed[kept])
+    assert np.array_equal(every.link_velocity, full.link_velocity[kept])
     bare = views.with_link_rows(kept, with_groups=False)  # the guard's binding links: no groups carried
     assert np.array_equal(bare.link_owner, owner[kept]) and bare.link_groups(compute=False) is None
     again = bare.link_groups()  # computed when asked after all

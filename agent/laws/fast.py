@@ -200,7 +200,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     views.link_groups()  # kept with the views: the copies below and the guard use them too
     keep = one_per_cell(views.link_owner, views.link_position, COINCIDENT_M)
     if keep is not None:  # coincident neighbours count once (the guard still sees every link)
-        views = views.with_link_rows(keep)
+        views = views.with_link_rows(keep, owners_and_positions_only=True)  # the law reads no other link array
     links = replaced(views, obstacle_owner=views.obstacle_owner[:0], obstacle_center=views.obstacle_center[:0],
                     obstacle_radius=views.obstacle_radius[:0])
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
