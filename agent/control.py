@@ -64,11 +64,18 @@ class PotentialTerms:
 def potential_terms(views: LocalViews, comm_range: float, k: float) -> PotentialTerms:
     """gamma, beta, alpha, log G and log D of eqs. (5)-(11) for every robot of ``views``."""
     n = views.robot_count
-    link_offset = take_rows(views.position, views.link_owner) - views.link_position
+    link_offset = take_rows(views.position, views.link_owner)
+    if link_offset.dtype == np.float64:  # q_i - q_j in place (the same values; one (E, 2) array fewer)
+        link_offset -= views.link_position
+    else:
+        link_offset = link_offset - views.link_position
     link_distance_sq = squared_norm_rows(link_offset)
     groups = views.link_groups()
     gamma = 0.5 * segment_sum(views.link_owner, link_distance_sq, n, groups)
-    beta = np.maximum(0.5 * (comm_range**2 - link_distance_sq), SMALLEST_CONSTRAINT)
+    # beta = max(0.5 (r^2 - d^2), SMALLEST_CONSTRAINT), computed in one array
+    beta = np.subtract(comm_range**2, link_distance_sq)
+    beta *= 0.5
+    np.maximum(beta, SMALLEST_CONSTRAINT, out=beta)
     log_g = segment_sum(views.link_owner, np.log(beta), n, groups)
     if views.obstacle_owner.size:
         obstacle_offset = take_rows(views.position, views.obstacle_owner) - views.obstacle_center
@@ -143,7 +150,9 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     terms = potential_terms(views, comm_range, k)
     gamma_over_k = terms.gamma / k
     n = views.robot_count
-    pi_over_g = 1.0 + take_rows(gamma_over_k, views.link_owner) / terms.beta
+    pi_over_g = take_rows(gamma_over_k, views.link_owner)  # 1 + gamma / (k beta), in one array
+    pi_over_g /= terms.beta
+    pi_over_g += 1.0
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
     pull = segment_sum_scaled(views.link_owner, pi_over_g, terms.link_offset, n, views.link_groups())
     if views.obstacle_owner.size:

@@ -70,9 +70,14 @@ def initial_pairs(positions: np.ndarray, comm_range: float) -> np.ndarray:
     return pairs[order]
 
 
-def _pair_distance(positions: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """(P,) |q_i - q_j| [m] of each pair (i, j) of ``pairs`` (P, 2)."""
-    return norm_rows(take_rows(positions, pairs[:, 0]) - take_rows(positions, pairs[:, 1]))
+def _pair_distance(positions: np.ndarray, pairs: np.ndarray, first: np.ndarray | None = None,
+                   second: np.ndarray | None = None) -> np.ndarray:
+    """(P,) |q_i - q_j| [m] of each pair (i, j) of ``pairs`` (P, 2); ``first``/``second``: the
+    columns i and j as contiguous (P,) arrays when the caller keeps them (a take along a
+    strided index column copies the index first)."""
+    offset = take_rows(positions, pairs[:, 0] if first is None else first)
+    offset -= take_rows(positions, pairs[:, 1] if second is None else second)  # q_i - q_j, in place
+    return norm_rows(offset)
 
 
 def update_pairs(
@@ -111,7 +116,8 @@ class PairTable:
     ``radius`` [m] at the ``anchor`` (N, 2) positions [m], key-sorted: ``pairs`` (T, 2),
     ``keys`` (T,) = i N + j. While no robot has moved ``skin`` / 2 [m] from its anchor it
     holds every pair closer than radius - skin (the two ends moved less than skin together).
-    ``links`` (E, 2): the link array it was last updated with, ``link_rows`` (E,) their rows."""
+    ``links`` (E, 2): the link array it was last updated with, ``link_rows`` (E,) their rows.
+    ``first``, ``second`` (T,): the columns of ``pairs`` as contiguous arrays (None: not kept)."""
 
     pairs: np.ndarray
     keys: np.ndarray
@@ -120,6 +126,8 @@ class PairTable:
     skin: float
     links: np.ndarray | None = None
     link_rows: np.ndarray | None = None
+    first: np.ndarray | None = None
+    second: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -149,10 +157,13 @@ def pair_table(positions: np.ndarray, comm_range: float) -> PairTable:
     skin = TABLE_SKIN_FRACTION * comm_range
     robot_count = positions.shape[0]
     keys = np.sort(_pair_keys(pairs_within(positions, comm_range + skin), robot_count))
-    pairs = np.empty((keys.shape[0], 2), dtype=np.intp)  # (keys // N, keys % N): keys >= 0
-    np.floor_divide(keys, robot_count, out=pairs[:, 0])
-    np.subtract(keys, pairs[:, 0] * robot_count, out=pairs[:, 1])
-    return PairTable(pairs=pairs, keys=keys, anchor=positions.copy(), radius=comm_range + skin, skin=skin)
+    first = np.floor_divide(keys, robot_count).astype(np.intp, copy=False)  # (keys // N, keys % N): keys >= 0
+    second = np.subtract(keys, first * robot_count).astype(np.intp, copy=False)
+    pairs = np.empty((keys.shape[0], 2), dtype=np.intp)
+    pairs[:, 0] = first
+    pairs[:, 1] = second
+    return PairTable(pairs=pairs, keys=keys, anchor=positions.copy(), radius=comm_range + skin, skin=skin,
+                     first=first, second=second)
 
 
 def _table_serves(table: PairTable | None, positions: np.ndarray, comm_range: float) -> bool:
@@ -175,7 +186,7 @@ def update_links(
     robot_count = positions.shape[0]
     if not _table_serves(table, positions, comm_range):
         table = pair_table(positions, comm_range)
-    table_distance = _pair_distance(positions, table.pairs)
+    table_distance = _pair_distance(positions, table.pairs, table.first, table.second)
     if table.links is pairs:
         rows = table.link_rows
         kept_mask = take_rows(table_distance, rows) < comm_range  # the same distances as _pair_distance's
@@ -186,7 +197,7 @@ def update_links(
         found = table.keys[slot] == link_keys if table.keys.size else np.zeros(link_keys.shape[0], dtype=bool)
         if np.any(kept_mask & ~found):  # a link in range the table lacks: not built for these links
             table = pair_table(positions, comm_range)
-            table_distance = _pair_distance(positions, table.pairs)
+            table_distance = _pair_distance(positions, table.pairs, table.first, table.second)
             slot = np.minimum(np.searchsorted(table.keys, link_keys), max(table.keys.size - 1, 0))
         rows = slot  # rows of the kept links are exact; the others are dropped below
     all_kept = bool(kept_mask.all())

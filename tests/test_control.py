@@ -165,3 +165,38 @@ def test_descent_direction_is_the_normalised_negative_gradient(scene):
     gradient = control.potential_gradient(views, COMM_RANGE, k)[0]
     direction = control.descent_direction(views, COMM_RANGE, k)[0]
     assert np.allclose(direction, -gradient / np.linalg.norm(gradient), atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 60), st.integers(0, 900), st.floats(1.0, 6.0), st.booleans())
+def test_potential_terms_and_weights_are_the_plain_expressions_bit_for_bit(seed, robots, links, k, obstacles):
+    """potential_terms and log_scaled_gradient_and_weights compute q_i - q_j, beta and
+    pi / G in place: bit for bit the plain numpy expressions (links beyond range clamped,
+    coincident points, owners sorted so that grouped sums run too)."""
+    from agent.views import segment_sum, segment_sum_scaled
+
+    rng = np.random.default_rng(seed)
+    position = rng.uniform(-5, 5, size=(robots, 2))
+    owner = np.sort(rng.integers(0, robots, size=links))
+    link_position = position[owner] + rng.uniform(-1.2, 1.2, size=(links, 2)) * COMM_RANGE
+    same = rng.random(links) < 0.1
+    link_position[same] = position[owner[same]]  # a neighbour on the robot itself
+    count = rng.integers(0, 3 * robots) if obstacles else 0
+    views = LocalViews(position=position, link_owner=owner, link_position=link_position,
+                       obstacle_owner=np.sort(rng.integers(0, robots, size=count)),
+                       obstacle_center=rng.uniform(-5, 5, size=(count, 2)), obstacle_radius=rng.uniform(0.1, 1, count))
+    terms = control.potential_terms(views, COMM_RANGE, k)
+    offset = position[owner] - link_position
+    distance_sq = np.einsum("ij,ij->i", offset, offset)
+    beta = np.maximum(0.5 * (COMM_RANGE**2 - distance_sq), control.SMALLEST_CONSTRAINT)
+    gamma = 0.5 * np.bincount(owner, weights=distance_sq, minlength=robots)
+    assert terms.link_offset.tobytes() == offset.tobytes() and terms.link_offset.shape == offset.shape
+    assert terms.beta.tobytes() == beta.tobytes() and terms.gamma.tobytes() == gamma.tobytes()
+    log_scale, pull, weights = control.log_scaled_gradient_and_weights(views, COMM_RANGE, k, of_log=True)
+    expected_weights = 1.0 + (terms.gamma / k)[owner] / beta
+    assert weights.tobytes() == expected_weights.tobytes()
+    expected_pull = segment_sum_scaled(owner, expected_weights, offset, robots)
+    if count:
+        delta = (terms.gamma / k)[views.obstacle_owner] / terms.alpha
+        expected_pull = expected_pull - segment_sum(views.obstacle_owner, delta[:, None] * terms.obstacle_offset, robots)
+    assert pull.tobytes() == expected_pull.tobytes()

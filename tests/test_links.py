@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from agent.links import (initial_pairs, is_connected, link_kept, next_link_set, robots_to_follow, robots_to_send_to,
-                         update_links, update_pairs)
+from agent.links import (_pair_distance, initial_pairs, is_connected, link_kept, next_link_set, pair_table,
+                         robots_to_follow, robots_to_send_to, update_links, update_pairs)
 
 RANGE, HYSTERESIS = 4.0, 0.1
 
@@ -232,3 +232,22 @@ def test_link_update_from_the_pair_table_matches_update_pairs(seed, robot_count,
         if not update.added.size and not update.broken.size:
             assert update.links is links
         links, table = update.links, update.table
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([2, 5, 40, 300]))
+def test_pair_distances_from_the_table_s_columns_are_the_plain_norms(seed, robot_count):
+    """The pair table keeps its pairs' columns contiguous (``first``, ``second``) and
+    _pair_distance subtracts in place: bit for bit np.linalg.norm(q_i - q_j), with and
+    without the columns (coincident robots included)."""
+    rng = np.random.default_rng(seed)
+    side = 4.0 * np.sqrt(np.pi * robot_count / 6.0)
+    positions = rng.uniform(0, side, size=(robot_count, 2))
+    positions[rng.random(robot_count) < 0.1] = positions[0]
+    table = pair_table(positions, RANGE)
+    assert table.first.flags.c_contiguous and table.second.flags.c_contiguous
+    assert np.array_equal(table.first, table.pairs[:, 0]) and np.array_equal(table.second, table.pairs[:, 1])
+    moved = positions + rng.normal(0, 0.3, size=positions.shape)
+    plain = np.linalg.norm(moved[table.pairs[:, 0]] - moved[table.pairs[:, 1]], axis=1)
+    assert _pair_distance(moved, table.pairs, table.first, table.second).tobytes() == plain.tobytes()
+    assert _pair_distance(moved, table.pairs).tobytes() == plain.tobytes()
