@@ -161,9 +161,10 @@ def _detour_before(position, target, owner, centre, radius):
 
 
 def test_detour_turns_the_blocked_robots_exactly_as_before():
-    """agent.laws.detour.detour, which turns the blocked robots' headings alone, gives every
-    robot the very direction of the version that turned all and selected (random scenes with
-    obstacles between robots and their targets)."""
+    """agent.laws.detour.detour, which merges the shadows of the robots that see an obstacle
+    alone and turns the blocked robots' headings alone, gives every robot the very direction
+    of the version that did both for all robots (random scenes with obstacles between robots
+    and their targets, sightings sorted by robot or not)."""
     from agent.laws.detour import detour
 
     rng = np.random.default_rng(14)
@@ -174,7 +175,9 @@ def test_detour_turns_the_blocked_robots_exactly_as_before():
         target = rng.uniform(0, 10, size=(n, 2))
         at_target = rng.random(n) < 0.05
         target[at_target] = position[at_target]  # no direction at all
-        owner = np.sort(rng.integers(0, n, size=m))
+        owner = rng.integers(0, n, size=m)
+        if rng.random() < 0.8:  # the simulator's sightings come robot by robot; unsorted ones too
+            owner.sort()
         centre = 0.5 * (position[owner] + target[owner]) + rng.normal(scale=0.3, size=(m, 2))
         radius = rng.uniform(0.1, 1.0, size=m)
         got = detour(position, target, owner, centre, radius)

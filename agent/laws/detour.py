@@ -75,26 +75,39 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
     n = position.shape[0]
     offset = target - position
     distance = norm_rows(offset)
-    heading = np.arctan2(offset[:, 1], offset[:, 0])
     direction = where_rows(distance > 0, divide_rows(offset, np.maximum(distance, 1e-300)), 0.0)
     if owner.size == 0:
         return direction
+    # The robots that see an obstacle (a few of a swarm), numbered 0..K-1 in index order: only
+    # they can be blocked; the others head straight for their targets. Their shadows are
+    # merged in arrays of K, not N (elementwise the same values: arctan2, cos and sin give an
+    # element the same bits in any array).
+    seen = np.zeros(n, dtype=bool)
+    seen[owner] = True
+    robots = seen.nonzero()[0]
+    count = robots.shape[0]
+    number = np.empty(n, dtype=np.intp)
+    number[robots] = np.arange(count)
+    local = take_rows(number, owner)  # each sighting's robot among the K
+    robot_offset = take_rows(offset, robots)
+    robot_distance = take_rows(distance, robots)
+    heading = np.arctan2(robot_offset[:, 1], robot_offset[:, 0])
     towards = centre - take_rows(position, owner)
     far = norm_rows(towards)
     half = np.arcsin(np.clip(radius / np.maximum(far, 1e-300), 0.0, 1.0))  # half-width of the shadow
-    middle = np.angle(np.exp(1j * (np.arctan2(towards[:, 1], towards[:, 0]) - take_rows(heading, owner))))
+    middle = np.angle(np.exp(1j * (np.arctan2(towards[:, 1], towards[:, 0]) - take_rows(heading, local))))
     low, high = middle - half, middle + half
-    front = (far - radius < take_rows(distance, owner)) & (np.abs(middle) < 0.5 * np.pi + half)
-    lo = np.zeros(n)
-    hi = np.zeros(n)
+    front = (far - radius < take_rows(robot_distance, local)) & (np.abs(middle) < 0.5 * np.pi + half)
+    lo = np.zeros(count)
+    hi = np.zeros(count)
     for _ in range(MERGE_ROUNDS):
-        touching = front & (low <= hi[owner]) & (high >= lo[owner])
-        new_lo = np.minimum(lo, _segment_min(owner[touching], low[touching], n, 0.0))
-        new_hi = np.maximum(hi, _segment_max(owner[touching], high[touching], n, 0.0))
+        touching = front & (low <= hi[local]) & (high >= lo[local])
+        new_lo = np.minimum(lo, _segment_min(local[touching], low[touching], count, 0.0))
+        new_hi = np.maximum(hi, _segment_max(local[touching], high[touching], count, 0.0))
         if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
             break
         lo, hi = new_lo, new_hi
-    blocked = ((lo < 0) & (hi > 0) & (distance > 0)).nonzero()[0]
+    blocked = ((lo < 0) & (hi > 0) & (robot_distance > 0)).nonzero()[0]
     if not blocked.size:
         return direction
     # the turned heading of the blocked robots alone (elementwise: the values of all robots' rows)
@@ -102,7 +115,7 @@ def detour(position: np.ndarray, target: np.ndarray, owner: np.ndarray, centre: 
     left = hi < -lo - TIE_RAD  # turning left is clearly shorter
     turn = np.where(left, hi + DETOUR_PAD_RAD, lo - DETOUR_PAD_RAD)
     angle = take_rows(heading, blocked) + turn
-    put_rows(direction, blocked, np.stack([np.cos(angle), np.sin(angle)], axis=1))
+    put_rows(direction, take_rows(robots, blocked), np.stack([np.cos(angle), np.sin(angle)], axis=1))
     return direction
 
 
