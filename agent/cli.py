@@ -256,6 +256,9 @@ def _agent(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dead-after", type=float, metavar="S", help="declare a silent, gone neighbour dead after S s")
     parser.add_argument("--ticks", type=int, metavar="N", help="stop after N ticks (tests, benchmarks)")
     parser.add_argument("--log-level", choices=LOG_LEVELS, help="log level")
+    parser.add_argument("--cpu-latency-us", type=int, metavar="US",
+                        help="hold a CPU wake-up latency request of US microseconds while running (Linux PM QoS, "
+                             "/dev/cpu_dma_latency; 0: idle CPUs poll; default: the config's, or none)")
     add_trust_arguments(parser, key_help="this robot's signing key (default: the config's [trust] key)")
     add_zenoh_arguments(
         parser, mode_help="Zenoh mode (default: the config's, or peer); client: through the router(s) of --connect",

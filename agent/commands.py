@@ -19,6 +19,7 @@ when none did.
 """
 from __future__ import annotations
 
+import contextlib
 import argparse
 import logging
 import signal
@@ -26,6 +27,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from agent.cli import DEFAULT_ROUTER_LISTEN, checked_addresses, transport_config, trust_options, zenoh_options
@@ -92,6 +94,8 @@ def agent_config_from_args(args: argparse.Namespace) -> "AgentConfig":
         config = config.model_copy(update={"hal": config.hal.model_copy(update={"options": options})})
     if args.log_level:
         config = config.model_copy(update={"log_level": args.log_level})
+    if args.cpu_latency_us is not None:
+        config = parse_agent_config({**config.model_dump(), "cpu_latency_us": args.cpu_latency_us}, "--cpu-latency-us")
     return config
 
 
@@ -112,13 +116,33 @@ def run_agent(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        run_robot(config, logger, max_ticks=args.ticks, on_runtime=runtimes.append)
+        with cpu_latency_request(config, logger):
+            run_robot(config, logger, max_ticks=args.ticks, on_runtime=runtimes.append)
     except KeyboardInterrupt:
         pass
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+@contextlib.contextmanager
+def cpu_latency_request(config: Any, logger: logging.Logger) -> Iterator[None]:
+    """Hold the config's ``cpu_latency_us`` PM QoS request (if any) around the run, logging
+    ``cpu_latency`` (held) or, once, ``cpu_latency_unavailable`` (the run goes on without)."""
+    from agent.cpu_latency import CpuLatencyRequest
+    from agent.logs import log_event
+
+    if config.cpu_latency_us is None:
+        yield
+        return
+    with CpuLatencyRequest(config.cpu_latency_us) as request:
+        if request.held:
+            log_event(logger, logging.INFO, "cpu_latency", latency_us=request.latency_us)
+        else:
+            log_event(logger, logging.WARNING, "cpu_latency_unavailable", latency_us=request.latency_us,
+                      reason=request.error)
+        yield
 
 
 # ------------------------------------------------------------------ tether router

@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from agent.brain import ControllerSettings, settings_from_tables
+from agent.cpu_latency import MAX_CPU_LATENCY_US
 from agent.errors import InputError, describe_validation_error, read_toml_file
 from agent.identity import TrustConfig
 from agent.messages import ROBOT_ID_PATTERN
@@ -120,6 +121,11 @@ class AgentConfig(Section):
     stats_every_s: bounded(0.1, 86_400.0, "s") = 10.0
     """Period of the ``stats`` log line (wall seconds)."""
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    cpu_latency_us: bounded(0, MAX_CPU_LATENCY_US, "us", integer=True) | None = None
+    """While running, ask the kernel to keep the CPUs out of idle states slower than this to
+    leave (Linux PM QoS, ``/dev/cpu_dma_latency``; 0: idle CPUs poll instead of halting).
+    Code that runs after a CPU woke runs faster; idle CPUs use more power. None: no request
+    (``agent.cpu_latency``)."""
     hal: HalSection = HalSection()
     swarm_params: SwarmParameters
     controller: ControllerParameters

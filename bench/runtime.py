@@ -1,6 +1,6 @@
 """Runtime benchmark: N real agent processes at 10 Hz on this machine, over Zenoh on loopback.
 
-    .venv/bin/python bench/runtime.py [--agents 3 9 25] [--seconds 20] [--repeats K] [--signing on off] [--write-docs]
+    .venv/bin/python bench/runtime.py [--agents 3 9 25] [--seconds 20] [--repeats K] [--signing on off] [--cpu-latency none 0] [--write-docs]
 
 For each N it prints publish-to-receive latency p50/p99 between processes (receive time minus
 the sender's publish time, one clock), tick jitter p50/p99 (how late each tick started), the
@@ -98,7 +98,7 @@ one machine). States go as datagrams either way (link ``tcp+datagrams``)."""
 
 
 def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, link: str = "tcp+datagrams",
-             topology: str = "mesh") -> dict:
+             topology: str = "mesh", cpu_latency_us: int | None = None) -> dict:
     # The first ``count`` agents run the grid of ``count`` (they expect each other at start-up);
     # the last one joins late (discovery) from the grid of ``count + 1`` and is killed.
     scenario = workdir / f"bench{count}.toml"
@@ -146,6 +146,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
             *zenoh_options(index), "--dead-after", "2",
             *(["--lease", str(LEASE_S)] if link == "tcp+quic" else []),
             *trust(robot), *datagrams,
+            *([] if cpu_latency_us is None else ["--cpu-latency-us", str(cpu_latency_us)]),
             "--log-level", "debug"], logs[robot]).process  # debug: one gather_miss event per missed gather
 
     try:
@@ -218,6 +219,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
         "signing": "on" if signing else "off",
         "link": link,
         "topology": topology,
+        "cpu_latency": "none" if cpu_latency_us is None else f"{cpu_latency_us} us",
         "measured_s": round(measured_s, 1),
         "latency_p50_ms": statistics.median(s["latency_p50_ms"] for s in stops),
         "latency_p99_ms": max(s["latency_p99_ms"] for s in stops),
@@ -239,7 +241,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
 
 
 COLUMNS = [
-    ("agents", "agents"), ("topology", "topology"), ("link", "link"), ("signing", "signing"), ("latency_p50_ms", "latency p50 [ms]"), ("latency_p99_ms", "latency p99 [ms]"),
+    ("agents", "agents"), ("topology", "topology"), ("link", "link"), ("signing", "signing"), ("cpu_latency", "CPU latency request"), ("latency_p50_ms", "latency p50 [ms]"), ("latency_p99_ms", "latency p99 [ms]"),
     ("jitter_p50_ms", "jitter p50 [ms]"), ("jitter_p99_ms", "jitter p99 [ms]"),
     ("gather_missed_pct", "gather missed [%]"), ("gather_missed_run_pct", "gather missed, whole run [%]"),
     ("skipped_ticks", "skipped ticks"),
@@ -275,7 +277,9 @@ def markdown(rows: list[dict], seconds: float, busy_before_pct: float | None = N
         "CPU per tick in its tick loop, its other Python threads (Zenoh delivers samples on one; the datagram "
         "receiver is one) and Zenoh's Rust threads (psutil per thread, mean over agents). Signing on: every state, beacon and truth signed "
         "(Ed25519, PyNaCl) and every received one verified against the case's roster, as `tether launch` runs; "
-        "off: `--insecure`. Latency and jitter p99: the worst agent's. "
+        "off: `--insecure`. CPU latency request: none, or every agent run with `--cpu-latency-us` (a Linux PM QoS "
+        "request held while it runs, agent.cpu_latency: idle CPUs stay out of idle states slower to leave). "
+        "Latency and jitter p99: the worst agent's. "
         "Targets: latency p99 < 5 ms and jitter p99 < 5 ms at 9 agents, 25 agents with < 1 % missed ticks, "
         "RSS < 80 MB per agent.",
     ]
@@ -312,20 +316,27 @@ def main() -> int:
     parser.add_argument("--topology", nargs="+", choices=TOPOLOGIES, default=["mesh"],
                         help="mesh (every agent a peer of every other, as tether launch) or router (one router on "
                              "this host, agents its clients); several: one row each")
+    parser.add_argument("--cpu-latency", nargs="+", default=["none"], metavar="US|none",
+                        help="run the agents with --cpu-latency-us US (a PM QoS request: idle CPUs stay out of "
+                             "slower idle states), or none; several: one row each")
     parser.add_argument("--write-docs", action="store_true", help="update docs/benchmarks.md")
     args = parser.parse_args()
     rows = []
     busy_before_pct = psutil.cpu_percent(interval=3.0)  # is anything else running?
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
+    try:
+        latencies = [None if text == "none" else int(text) for text in args.cpu_latency]
+    except ValueError:
+        parser.error(f"--cpu-latency: each value must be an integer number of microseconds or none, got {args.cpu_latency}")
     with tempfile.TemporaryDirectory(prefix="tether-bench-") as directory:
         workdir = (args.keep_logs if args.keep_logs is not None else Path(directory)).resolve()
         workdir.mkdir(parents=True, exist_ok=True)
         for count in args.agents:
             for _ in range(args.repeats):
-                for signing, link, topology in ((s, k, t) for s in args.signing for k in args.link
-                                                for t in args.topology):
-                    row = run_case(count, args.seconds, workdir, signing == "on", link, topology)
+                for signing, link, topology, latency in ((s, k, t, c) for s in args.signing for k in args.link
+                                                         for t in args.topology for c in latencies):
+                    row = run_case(count, args.seconds, workdir, signing == "on", link, topology, latency)
                     rows.append(row)
                     print(json.dumps(row), flush=True)
     text = markdown(rows, args.seconds, busy_before_pct)

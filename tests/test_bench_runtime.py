@@ -4,6 +4,7 @@ per row. No timing asserts: the numbers go to docs/benchmarks.md, not into a tes
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "runtime.py"
 
 def test_a_small_case_measures_every_column(tmp_path):
     completed = subprocess.run([sys.executable, str(SCRIPT), "--agents", "2", "--seconds", "2",
-                                "--keep-logs", str(tmp_path)], capture_output=True, text=True, timeout=180)
+                                "--keep-logs", str(tmp_path), "--cpu-latency", "0"], capture_output=True, text=True, timeout=180)
     assert completed.returncode == 0, completed.stderr[-3000:]
     lines = completed.stdout.splitlines()
     rows = [json.loads(line) for line in lines if line.startswith("{")]
@@ -33,4 +34,11 @@ def test_a_small_case_measures_every_column(tmp_path):
     header, body = [cell.strip() for cell in table[0].split("|")[1:-1]], [cell.strip() for cell in table[2].split("|")[1:-1]]
     assert len(body) == len(header) > 10 and body[0] == "2", table[:3]
     assert "-" not in body, table[:3]  # a column not measured shows as "-"
-    assert list(tmp_path.glob("*.log")), "the agents' logs are kept with --keep-logs"
+    logs = list(tmp_path.glob("*.log"))
+    assert logs, "the agents' logs are kept with --keep-logs"
+    # --cpu-latency 0: every agent held the PM QoS request (or, not root, said it could not)
+    assert row["cpu_latency"] == "0 us"
+    wanted = "cpu_latency" if os.access("/dev/cpu_dma_latency", os.W_OK) else "cpu_latency_unavailable"
+    events = {log.name: [json.loads(line).get("event") for line in log.read_text().splitlines() if line.startswith("{")]
+              for log in logs if "router" not in log.name}
+    assert len(events) >= 3 and all(wanted in found for found in events.values()), events

@@ -87,6 +87,14 @@ def test_bad_input_exits_2_with_one_line(args):
     assert len([line for line in completed.stderr.splitlines() if "error" in line or "tether" in line]) >= 1
 
 
+@pytest.mark.parametrize("value", ["-5", "1000001"])
+def test_an_absurd_cpu_latency_request_exits_2_naming_the_option_and_range(value):
+    completed = tether("agent", "--scenario", "paper3", "--id", "p1", "--insecure", "--cpu-latency-us", value, "--ticks", "1")
+    assert completed.returncode == 2, completed.stderr
+    assert completed.stderr.strip().splitlines() == [
+        f"tether agent: --cpu-latency-us: cpu_latency_us: must be in [0, 1000000] us, got {value}"]
+
+
 def test_a_crash_inside_a_command_exits_3_not_1(monkeypatch, tmp_path, capsys):
     import sim.runner
 
