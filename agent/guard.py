@@ -143,7 +143,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, squared_norm_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -549,14 +549,20 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     # (SLACK_RESERVE_M less, so that rounding can only call a link binding, never slack).
     room = 2.0 * (limit - spread) - SLACK_RESERVE_M
     room_sq = np.where(room > 0, room * room, -1.0)
-    offset = views.link_position - take_rows(views.position, owner)
-    slack = squared_norm_rows(offset) <= take_rows(room_sq, owner)
+    # squared_norm_rows(link_position - position[owner]) in one (E, 2) array, in place (no
+    # fresh (E, 2) temporaries: at thousands of links each costs its page faults)
+    squares = take_rows(views.position, owner)
+    np.subtract(views.link_position, squares, out=squares)
+    np.multiply(squares, squares, out=squares)
+    distance_sq = squares[:, 0] + squares[:, 1]
+    slack = distance_sq <= take_rows(room_sq, owner)
     age = views.ages()
     stale = (age > 0).nonzero()[0]
     if stale.size:  # a stale state moves the bound on: as it was, for those links alone
         travel = take_rows(age, stale) * h
         moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
-        bound = 0.5 * norm_rows(take_rows(offset, stale)) + take_rows(spread, take_rows(owner, stale)) \
+        # norm_rows(offset[stale]): the root of the same sum of squares
+        bound = 0.5 * np.sqrt(take_rows(distance_sq, stale)) + take_rows(spread, take_rows(owner, stale)) \
             + (moved + 0.5 * v * travel)
         slack[stale] = bound <= limit
     slack &= views.confirmed()

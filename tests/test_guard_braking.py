@@ -510,3 +510,58 @@ def test_slack_links_squared_test_is_the_bound_up_to_its_reserve(seed, robot_cou
     assert not np.any(got & ~expected)
     differ = np.flatnonzero(got != expected)
     assert np.all(views.ages()[differ] == 0) and np.all(bound[differ] > limit - 2 * guard.SLACK_RESERVE_M - 1e-14)
+
+
+def _slack_links_as_was(views: LocalViews, s: ControllerSettings) -> np.ndarray:
+    """guard.slack_links before the guard pass (issue 14): the offsets as a fresh array, their
+    squared norms by squared_norm_rows, the stale links' lengths by norm_rows of the offsets."""
+    from agent.views import norm_rows, squared_norm_rows, take_rows
+
+    owner = views.link_owner
+    v, h, m, a = s.max_speed, s.tick_s, s.margin, s.max_accel
+    own_speed = norm_rows(views.own_velocity())
+    fastest = own_speed + a * h
+    spread = h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h)
+    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
+    limit = 0.5 * (s.comm_range - 2.0 * m - worst_reach) - guard.SLACK_M
+    room = 2.0 * (limit - spread) - guard.SLACK_RESERVE_M
+    room_sq = np.where(room > 0, room * room, -1.0)
+    offset = views.link_position - take_rows(views.position, owner)
+    slack = squared_norm_rows(offset) <= take_rows(room_sq, owner)
+    age = views.ages()
+    stale = (age > 0).nonzero()[0]
+    if stale.size:
+        travel = take_rows(age, stale) * h
+        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
+        bound = 0.5 * norm_rows(take_rows(offset, stale)) + take_rows(spread, take_rows(owner, stale)) \
+            + (moved + 0.5 * v * travel)
+        slack[stale] = bound <= limit
+    slack &= views.confirmed()
+    return slack
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robot_count=st.integers(2, 80), accel=st.floats(0.3, 5.0),
+       stretch=st.sampled_from([1.0, 1.6, 2.2]))
+def test_slack_links_in_place_is_the_version_before_bit_for_bit(seed, robot_count, accel, stretch):
+    """guard.slack_links (offsets squared in place, the stale links' lengths the roots of the
+    same sums of squares) calls the very links slack that the version before did, links at the
+    edge of their room included."""
+    rng = np.random.default_rng(seed)
+    s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel)
+    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
+    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
+                          "link_position": views.link_position * stretch})
+    _, bound, limit = _slack_links_plain(views, s)
+    length = np.linalg.norm(views.link_position - views.position[views.link_owner], axis=1)
+    edge = np.flatnonzero(rng.random(length.shape[0]) < 0.3)
+    target = np.maximum(length[edge] + 2.0 * (limit - bound[edge]), 0.0) \
+        + rng.choice([1e-6, 1e-13, 0.0], size=edge.size) * rng.uniform(-1.0, 1.0, size=edge.size)
+    direction = rng.normal(size=(edge.size, 2))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
+    known = views.link_position.copy()
+    known[edge] = views.position[views.link_owner[edge]] + np.maximum(target, 0.0)[:, None] * direction
+    views = LocalViews(**{**views.__dict__, "link_position": known})
+    got = guard.slack_links(views, s)
+    expected = _slack_links_as_was(views, s)
+    assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
