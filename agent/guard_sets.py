@@ -116,6 +116,12 @@ def subset(sets: Constraints, robots: np.ndarray) -> Constraints:
 def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each row, the interval [lo, hi] of s in [0, 1] with |p0 + s p1| + b s <= a (a
     convex function of s, so an interval); lo > hi when there is none."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return _disk_interval_quiet(p0, p1, a, b)
+
+
+def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``_disk_interval`` for callers that silence invalid, divide and overflow warnings already."""
     p1_sq = dot_rows(p1, p1)
     p0_sq = dot_rows(p0, p0)
     f0 = np.sqrt(p0_sq) - a
@@ -123,31 +129,37 @@ def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray)
     qa = p1_sq - b * b
     qb = dot_rows(p0, p1) + a * b
     qc = p0_sq - a * a
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        disc = qb * qb - qa * qc
-        root = np.sqrt(np.maximum(disc, 0.0))
-        t = -(qb + np.where(qb >= 0, root, -root))
-        linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
-        first = np.where(linear, -qc / (2.0 * qb), t / qa)
-        second = np.where(linear, first, qc / t)
-        real = (disc >= 0) | linear
-        floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
-        # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1]
-        valid_first = np.isfinite(first) & real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
-        valid_second = np.isfinite(second) & real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
+    disc = qb * qb - qa * qc
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t = -(qb + np.where(qb >= 0, root, -root))
+    linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
+    first = np.where(linear, -qc / (2.0 * qb), t / qa)
+    second = np.where(linear, first, qc / t)
+    real = (disc >= 0) | linear
+    floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
+    # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1]
+    valid_first = np.isfinite(first) & real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
+    valid_second = np.isfinite(second) & real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
     low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
     high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
-    lo = np.where(f0 <= 0, 0.0, np.minimum(low_root, np.where(f1 <= 0, 1.0, np.inf)))
-    hi = np.where(f1 <= 0, 1.0, np.maximum(high_root, np.where(f0 <= 0, 0.0, -np.inf)))
+    start_in, end_in = f0 <= 0, f1 <= 0
+    lo = np.where(start_in, 0.0, np.minimum(low_root, np.where(end_in, 1.0, np.inf)))
+    hi = np.where(end_in, 1.0, np.maximum(high_root, np.where(start_in, 0.0, -np.inf)))
     return lo, hi
 
 
 def _plane_interval(f0: np.ndarray, f1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The interval of s in [0, 1] with (1 - s) f0 + s f1 <= 0; lo > hi when there is none."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        cross = f0 / (f0 - f1)
-    lo = np.where(f0 <= 0, 0.0, np.where(f1 <= 0, cross, np.inf))
-    hi = np.where(f1 <= 0, 1.0, np.where(f0 <= 0, cross, -np.inf))
+        return _plane_interval_quiet(f0, f1)
+
+
+def _plane_interval_quiet(f0: np.ndarray, f1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``_plane_interval`` for callers that silence invalid and divide warnings already."""
+    cross = f0 / (f0 - f1)
+    start_in, end_in = f0 <= 0, f1 <= 0
+    lo = np.where(start_in, 0.0, np.where(end_in, cross, np.inf))
+    hi = np.where(end_in, 1.0, np.where(start_in, cross, -np.inf))
     return lo, hi
 
 
@@ -162,26 +174,33 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
     before): each constraint becomes |p0 + s p1| + b s <= a (disk) or linear in s (half-plane)
     on one or two pieces, closed form. Every constraint is convex in u, so the hull of the
     pieces' intervals is inside it too."""
+    # One errstate for the whole search (its interval helpers' quiet versions inside).
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return _segment_fraction_quiet(position, start, end, sets, tick_s, max_accel)
+
+
+def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.ndarray, sets: Constraints,
+                            tick_s: float, max_accel: float) -> tuple[np.ndarray, np.ndarray]:
     n = position.shape[0]
     lo = np.zeros(n)
-    hi = np.ones(n)
+    hi = np.empty(n)
+    hi.fill(1.0)
     speed_start, speed_end = _norm(start), _norm(end)
     beta_start = braking_travel(speed_start, max_accel, tick_s)
     beta_end = braking_travel(speed_end, max_accel, tick_s)
     x_start = position + tick_s * start
     x_end = position + tick_s * end
     free = 0.5 * max_accel * tick_s if math.isfinite(max_accel) else math.inf  # beta = 0 up to this speed
-    with np.errstate(invalid="ignore", divide="ignore"):
-        knee = np.where((speed_start < free) & (speed_end > free),
-                        (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
-        split = knee > 0
-        # After the knee: beta rises from 0 at the knee to beta_end at s = 1 (chord); without one,
-        # the chord from beta_start to beta_end.
-        slope = np.where(split, beta_end / np.where(split, 1.0 - knee, 1.0), beta_end - beta_start)
+    knee = np.where((speed_start < free) & (speed_end > free),
+                    (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
+    split = knee > 0
+    # After the knee: beta rises from 0 at the knee to beta_end at s = 1 (chord); without one,
+    # the chord from beta_start to beta_end.
+    slope = np.where(split, beta_end / np.where(split, 1.0 - knee, 1.0), beta_end - beta_start)
     offset = np.where(split, -slope * knee, beta_start)  # beta bound = offset + slope s
     # A constraint that holds at both ends holds along the whole segment (it is convex in u):
     # only the others are solved. A reach constraint whose segment has a knee is solved on
-    # both pieces (beta = 0 before the knee), in the same batch.
+    # both pieces (beta = 0 before the knee), in the same batch (no copies when none has).
     if sets.disk_owner.size:
         reach_all = sets.disk_reach_or_zero()
         radius_all = sets.disk_radius - EPS
@@ -193,16 +212,22 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         active = ((end_value > 0) | (start_value > 0)).nonzero()[0]
         if active.size:
             o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
-            p0 = take_rows(x_start, o) - take_rows(sets.disk_center, active)
-            p1 = take_rows(x_end, o) - take_rows(x_start, o)
+            start_o = take_rows(x_start, o)
+            p0 = start_o - take_rows(sets.disk_center, active)
+            p1 = take_rows(x_end, o) - start_o
             split_o, knee_o = take_rows(split, o), take_rows(knee, o)
             cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
-            low, high = _disk_interval(np.concatenate([p0, take_rows(p0, cut)]),
-                                       np.concatenate([p1, take_rows(p1, cut)]),
-                                       np.concatenate([radius - reach * take_rows(offset, o), take_rows(radius, cut)]),
-                                       np.concatenate([reach * take_rows(slope, o), np.zeros(cut.size)]))
-            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            if cut.size:
+                low, high = _disk_interval_quiet(np.concatenate([p0, take_rows(p0, cut)]),
+                                                 np.concatenate([p1, take_rows(p1, cut)]),
+                                                 np.concatenate([radius - reach * take_rows(offset, o),
+                                                                 take_rows(radius, cut)]),
+                                                 np.concatenate([reach * take_rows(slope, o), np.zeros(cut.size)]))
+                low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            else:
+                low, high = _disk_interval_quiet(p0, p1, radius - reach * take_rows(offset, o),
+                                                 reach * take_rows(slope, o))
             low = np.where(split_o, np.maximum(low, knee_o), low)
             if cut.size:
                 first_high = np.minimum(first_high, take_rows(knee_o, cut))
@@ -223,10 +248,13 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
             offset_o, split_o, knee_o = take_rows(offset, o), take_rows(split, o), take_rows(knee, o)
             cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
-            low, high = _plane_interval(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
-                                        np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
-                                                        take_rows(n1, cut)]))
-            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            if cut.size:
+                low, high = _plane_interval_quiet(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
+                                                  np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
+                                                                  take_rows(n1, cut)]))
+                low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            else:
+                low, high = _plane_interval_quiet(n0 + reach * offset_o, n1 + reach * (offset_o + take_rows(slope, o)))
             low = np.where(split_o, np.maximum(low, knee_o), low)
             if cut.size:
                 first_high = np.minimum(first_high, take_rows(knee_o, cut))

@@ -684,3 +684,159 @@ def test_projection_is_the_plain_projection_bit_for_bit(seed, robots, rounds, on
     got = guard.project(points, sets, reach, rounds)
     expected = _project_plain(points, sets, reach, rounds)
     assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
+
+
+# agent.guard_sets.segment_fraction as it was before the guard pass (issue 14): the reference
+# for the one-errstate version that skips the knee copies when no active constraint has one.
+from agent import guard_sets  # noqa: E402
+from agent.control import braking_travel  # noqa: E402
+from agent.views import dot_rows, norm_rows, take_rows  # noqa: E402
+
+
+def _disk_interval_as_was(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """As it was (agent/guard_sets.py before the guard pass)."""
+    p1_sq = dot_rows(p1, p1)
+    p0_sq = dot_rows(p0, p0)
+    f0 = np.sqrt(p0_sq) - a
+    f1 = norm_rows(p0 + p1) + b - a
+    qa = p1_sq - b * b
+    qb = dot_rows(p0, p1) + a * b
+    qc = p0_sq - a * a
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        disc = qb * qb - qa * qc
+        root = np.sqrt(np.maximum(disc, 0.0))
+        t = -(qb + np.where(qb >= 0, root, -root))
+        linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
+        first = np.where(linear, -qc / (2.0 * qb), t / qa)
+        second = np.where(linear, first, qc / t)
+        real = (disc >= 0) | linear
+        floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
+        # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1]
+        valid_first = np.isfinite(first) & real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
+        valid_second = np.isfinite(second) & real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
+    low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
+    high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
+    lo = np.where(f0 <= 0, 0.0, np.minimum(low_root, np.where(f1 <= 0, 1.0, np.inf)))
+    hi = np.where(f1 <= 0, 1.0, np.maximum(high_root, np.where(f0 <= 0, 0.0, -np.inf)))
+    return lo, hi
+
+
+def _plane_interval_as_was(f0: np.ndarray, f1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """As it was (agent/guard_sets.py before the guard pass)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cross = f0 / (f0 - f1)
+    lo = np.where(f0 <= 0, 0.0, np.where(f1 <= 0, cross, np.inf))
+    hi = np.where(f1 <= 0, 1.0, np.where(f0 <= 0, cross, -np.inf))
+    return lo, hi
+
+
+def _segment_fraction_as_was(position: np.ndarray, start: np.ndarray, end: np.ndarray, sets: Constraints,
+                     tick_s: float, max_accel: float) -> tuple[np.ndarray, np.ndarray]:
+    """As it was (agent/guard_sets.py before the guard pass)."""
+    n = position.shape[0]
+    lo = np.zeros(n)
+    hi = np.ones(n)
+    speed_start, speed_end = norm_rows(start), norm_rows(end)
+    beta_start = braking_travel(speed_start, max_accel, tick_s)
+    beta_end = braking_travel(speed_end, max_accel, tick_s)
+    x_start = position + tick_s * start
+    x_end = position + tick_s * end
+    free = 0.5 * max_accel * tick_s if math.isfinite(max_accel) else math.inf  # beta = 0 up to this speed
+    with np.errstate(invalid="ignore", divide="ignore"):
+        knee = np.where((speed_start < free) & (speed_end > free),
+                        (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
+        split = knee > 0
+        # After the knee: beta rises from 0 at the knee to beta_end at s = 1 (chord); without one,
+        # the chord from beta_start to beta_end.
+        slope = np.where(split, beta_end / np.where(split, 1.0 - knee, 1.0), beta_end - beta_start)
+    offset = np.where(split, -slope * knee, beta_start)  # beta bound = offset + slope s
+    # A constraint that holds at both ends holds along the whole segment (it is convex in u):
+    # only the others are solved. A reach constraint whose segment has a knee is solved on
+    # both pieces (beta = 0 before the knee), in the same batch.
+    if sets.disk_owner.size:
+        reach_all = sets.disk_reach_or_zero()
+        radius_all = sets.disk_radius - guard.EPS
+        o_all = sets.disk_owner
+        end_value = norm_rows(take_rows(x_end, o_all) - sets.disk_center) + reach_all * take_rows(beta_end, o_all) \
+            - radius_all
+        start_value = norm_rows(take_rows(x_start, o_all) - sets.disk_center) \
+            + reach_all * take_rows(beta_start, o_all) - radius_all
+        active = ((end_value > 0) | (start_value > 0)).nonzero()[0]
+        if active.size:
+            o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
+            p0 = take_rows(x_start, o) - take_rows(sets.disk_center, active)
+            p1 = take_rows(x_end, o) - take_rows(x_start, o)
+            split_o, knee_o = take_rows(split, o), take_rows(knee, o)
+            cut = (split_o & (reach > 0)).nonzero()[0]
+            count = active.size
+            low, high = _disk_interval_as_was(np.concatenate([p0, take_rows(p0, cut)]),
+                                       np.concatenate([p1, take_rows(p1, cut)]),
+                                       np.concatenate([radius - reach * take_rows(offset, o), take_rows(radius, cut)]),
+                                       np.concatenate([reach * take_rows(slope, o), np.zeros(cut.size)]))
+            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            low = np.where(split_o, np.maximum(low, knee_o), low)
+            if cut.size:
+                first_high = np.minimum(first_high, take_rows(knee_o, cut))
+                low[cut], high[cut] = guard_sets._hull(first_low, first_high, take_rows(low, cut), take_rows(high, cut))
+            np.maximum.at(lo, o, low)
+            np.minimum.at(hi, o, high)
+    if sets.plane_owner.size:
+        reach_all = sets.plane_reach_or_zero()
+        o_all = sets.plane_owner
+        limit_all = sets.plane_offset - guard.EPS
+        n0_all = dot_rows(sets.plane_normal, take_rows(x_start, o_all)) - limit_all
+        n1_all = dot_rows(sets.plane_normal, take_rows(x_end, o_all)) - limit_all
+        active = ((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
+                  | (n1_all + reach_all * take_rows(beta_end, o_all) > 0)).nonzero()[0]
+        if active.size:
+            o, reach = take_rows(o_all, active), take_rows(reach_all, active)
+            n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
+            offset_o, split_o, knee_o = take_rows(offset, o), take_rows(split, o), take_rows(knee, o)
+            cut = (split_o & (reach > 0)).nonzero()[0]
+            count = active.size
+            low, high = _plane_interval_as_was(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
+                                        np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
+                                                        take_rows(n1, cut)]))
+            low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
+            low = np.where(split_o, np.maximum(low, knee_o), low)
+            if cut.size:
+                first_high = np.minimum(first_high, take_rows(knee_o, cut))
+                low[cut], high[cut] = guard_sets._hull(first_low, first_high, take_rows(low, cut), take_rows(high, cut))
+            np.maximum.at(lo, o, low)
+            np.minimum.at(hi, o, high)
+    feasible = lo <= hi
+    # np.clip(hi, 0.0, 1.0) as its two comparisons (the same values, -0 and NaN included)
+    return feasible, np.where(feasible, np.minimum(np.maximum(0.0, hi), 1.0), 0.0)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 30), st.sampled_from(["none", "some", "all"]),
+       st.sampled_from([2.0, math.inf]))
+def test_segment_fraction_is_the_plain_search_bit_for_bit(seed, robots, knees, accel):
+    """agent.guard_sets.segment_fraction (one errstate, no knee copies when no active
+    constraint's segment has a knee) gives the very (feasible, s) of the version before, for
+    segments with no knee, some or all robots with one (|start| < a h / 2 < |end|), reach and
+    plain constraints, ends on a boundary and robots without constraints."""
+    rng = np.random.default_rng(seed)
+    tick = 0.1
+    sets = _random_constraints(rng, robots)
+    if sets.plane_owner.size:
+        sets = guard.Constraints(**{**sets.__dict__, "plane_normal": guard.unit(sets.plane_normal)[1]})
+    position = rng.normal(size=(robots, 2))
+    end = rng.normal(size=(robots, 2))
+    start = rng.normal(size=(robots, 2))
+    free = 0.5 * 2.0 * tick
+    start_speed = np.linalg.norm(start, axis=1)
+    if knees == "none":  # every start at least as fast as the knee's speed
+        start *= (np.maximum(start_speed, free * 1.1) / np.maximum(start_speed, 1e-300))[:, None]
+    else:  # these starts below it, these ends above it
+        chosen = rng.random(robots) < (0.5 if knees == "some" else 2.0)
+        start[chosen] *= (rng.uniform(0.0, free, chosen.sum()) / np.maximum(start_speed[chosen], 1e-300))[:, None]
+        end_speed = np.linalg.norm(end[chosen], axis=1)
+        end[chosen] *= (np.maximum(end_speed, free * 1.5) / np.maximum(end_speed, 1e-300))[:, None]
+    if sets.disk_owner.size and rng.random() < 0.3:  # some ends exactly on a disk's centre
+        end[sets.disk_owner[:1]] = (sets.disk_center[:1] - position[sets.disk_owner[:1]]) / tick
+    got = guard_sets.segment_fraction(position, start, end, sets, tick, accel)
+    expected = _segment_fraction_as_was(position, start, end, sets, tick, accel)
+    for a, b in zip(got, expected):
+        assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
