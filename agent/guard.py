@@ -261,7 +261,8 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     center = 0.5 * (own + other)
     radius = np.maximum(0.5 * (distance - drift) + reach_own,
                         0.5 * (comm_range - 2.0 * margin + reach_own - reach_other)) - 0.5 * drift
-    reach = np.ones(owner.shape[0])
+    reach = np.empty(owner.shape[0])  # np.ones without its Python-level wrapper
+    reach.fill(1.0)
     outside = (radius <= 0) | (0.5 * distance + reach_own > radius)
     # Outside the shrunk set: the ray set toward q^_j (module docstring) instead of braking.
     ray_length = distance - _SQRT2 * drift
@@ -361,7 +362,8 @@ def constraints(views: LocalViews, settings: "ControllerSettings") -> Constraint
     hold[links.owner[links.hold]] = True
     hold[body_owner[body_hold]] = True
     # Ray sets keep the owner's speed (and so its reach) from growing: a disk round q_i.
-    cap = np.full(n, np.inf)
+    cap = np.empty(n)
+    cap.fill(np.inf)
     np.minimum.at(cap, links.owner[links.ray], links.ray_speed[links.ray])
     capped = np.nonzero(np.isfinite(cap))[0]
     disk_owner = np.concatenate([links.owner, capped])

@@ -315,7 +315,8 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane).
     offset = np.empty((owner.shape[0], 2))
     offset[k:] = sets.plane_normal
-    length = np.ones(owner.shape[0])
+    length = np.empty(owner.shape[0])
+    length.fill(1.0)
     violation = np.empty(owner.shape[0])
     dx, dy, plane_x, plane_y = offset[:k, 0], offset[:k, 1], sets.plane_normal[:, 0], sets.plane_normal[:, 1]
     for _ in range(rounds):
@@ -332,7 +333,8 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         candidates = ((violation > 0) & (violation == worst.take(owner))).nonzero()[0]
         if candidates.size == 0:
             break
-        pick = np.full(n, -1, dtype=np.intp)
+        pick = np.empty(n, dtype=np.intp)  # np.full(n, -1) without its Python-level wrapper
+        pick.fill(-1)
         pick[owner.take(candidates)] = candidates  # one most violated constraint per robot
         chosen = pick[pick >= 0]
         moved = owner.take(chosen)
