@@ -225,6 +225,9 @@ def _launch(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, metavar="S",
                         help="give up after S wall seconds (default: duration / time scale + startup + 30)")
     parser.add_argument("--log-dir", type=Path, metavar="DIR", help="keep each process's JSON log in DIR")
+    parser.add_argument("--cpu-latency-us", type=int, metavar="US",
+                        help="every agent holds a CPU wake-up latency request of US microseconds (Linux PM QoS; "
+                             "0: idle CPUs poll instead of halting; default: none)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     parser.add_argument("--no-drives", action="store_true",
                         help="do not start simulated drives for can-odrive robots (real or external drives)")

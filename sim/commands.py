@@ -91,7 +91,7 @@ def run_launch(args: argparse.Namespace) -> int:
         drop=args.drop, time_scale=args.time_scale, swarm=args.swarm, mcap_path=args.mcap,
         record=args.plot is not None, multicast=args.multicast, startup_s=args.startup, timeout_s=args.timeout,
         log_dir=args.log_dir, start_drives=not args.no_drives, show_progress=not args.quiet,
-        foxglove_port=args.foxglove, insecure=args.insecure,
+        foxglove_port=args.foxglove, insecure=args.insecure, cpu_latency_us=args.cpu_latency_us,
     )
     console = Console(stderr=True)
     outcome = launch(scenario, args.scenario, settings, console)

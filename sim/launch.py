@@ -1,6 +1,7 @@
 """`tether launch SCENARIO`: one agent process per robot plus a monitor, on this machine.
 
     tether launch SCENARIO [--json OUT] [--mcap FILE] [--drop P] [--time-scale X] [--swarm NAME] [--plot DIR]
+        [--cpu-latency-us US]
 
 :func:`launch` does it (the command, ``sim.commands.run_launch``, reads the options and
 prints the summary).
@@ -36,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agent.cpu_latency import MAX_CPU_LATENCY_US
 from agent.errors import RunFailed
 from agent.errors import InputError
 from agent.transport.zenoh_config import swarm_endpoints
@@ -122,6 +124,8 @@ class LaunchSettings:
         log there (None: the work directory). start_drives: start simulated drives for
         can-odrive robots. show_progress: a progress bar on the console. foxglove_port: the
         monitor serves the live view on 127.0.0.1:PORT (None: no live view).
+        cpu_latency_us: every agent runs with ``--cpu-latency-us`` (agent.cpu_latency; None:
+        no request).
     """
 
     drop: float | None = None
@@ -136,6 +140,7 @@ class LaunchSettings:
     start_drives: bool = True
     show_progress: bool = True
     foxglove_port: int | None = None
+    cpu_latency_us: int | None = None
     insecure: bool = False
     """No keys: nothing signed, nothing verified (default: a fleet roster and a key per robot
     and for the operator, made for the run in ``<work dir>/keys``, agent.identity)."""
@@ -162,6 +167,8 @@ def check_settings(scenario: Any, settings: LaunchSettings) -> None:
         raise InputError(f"--drop: must be in [0, 1), got {settings.drop}")
     if not 0.0 < settings.time_scale <= 100.0:
         raise InputError(f"--time-scale: must be in (0, 100], got {settings.time_scale}")
+    if settings.cpu_latency_us is not None and not 0 <= settings.cpu_latency_us <= MAX_CPU_LATENCY_US:
+        raise InputError(f"--cpu-latency-us: must be in [0, {MAX_CPU_LATENCY_US}] us, got {settings.cpu_latency_us}")
     hardware = [robot.id for robot in scenario.robots if on_hardware(robot)]
     if hardware and settings.time_scale != 1.0:
         raise InputError(f"--time-scale: robots on hardware backends ({', '.join(hardware)}) run in real time; "
@@ -263,6 +270,8 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
                 argv += drives[robot].agent_argv
             if settings.drop is not None:
                 argv += ["--drop", str(settings.drop)]
+            if settings.cpu_latency_us is not None:
+                argv += ["--cpu-latency-us", str(settings.cpu_latency_us)]
             agents.append(group.start(robot, argv, log_dir / f"{robot}.log"))
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.fields[status]}"), TimeElapsedColumn(),

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -73,7 +74,7 @@ def test_launch_converges_without_breaking_a_link(tmp_path, scenario):
 
 @pytest.mark.parametrize("scenario", ["paper3.toml", "paper9.toml"])
 def test_launch_with_30_percent_drops_converges_without_breaking_a_link(tmp_path, scenario):
-    result, wall_s = launch(tmp_path, scenario, "--drop", "0.3")
+    result, wall_s = launch(tmp_path, scenario, "--drop", "0.3", "--cpu-latency-us", "0")
     assert result["converged"] is True, result
     assert result["links_broken"] == 0
     assert wall_s < 120.0
@@ -81,6 +82,11 @@ def test_launch_with_30_percent_drops_converges_without_breaking_a_link(tmp_path
     drops = sum(s["injected_drops"].get("drop", 0) for name, s in stops.items() if name != "monitor")
     received = sum(s["states_received"] for name, s in stops.items() if name != "monitor")
     assert drops / (drops + received) == pytest.approx(0.3, abs=0.03)  # the fault layer really dropped
+    # --cpu-latency-us reached every agent: each held the PM QoS request (or, not root, said why not)
+    wanted = "cpu_latency" if os.access("/dev/cpu_dma_latency", os.W_OK) else "cpu_latency_unavailable"
+    held = {name: any(e.get("event") == wanted for e in read_events(tmp_path / "logs" / f"{name}.log"))
+            for name in stops if name != "monitor"}
+    assert len(held) == result["robots"] and all(held.values()), held
 
 
 # ------------------------------------------------------------------ kill and restart
