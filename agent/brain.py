@@ -8,7 +8,7 @@ property of the robot. The law is a plugin found by name (``agent.laws``); the s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -93,6 +93,43 @@ def rejoin_velocity(position: np.ndarray, velocity: np.ndarray, toward: np.ndarr
     result = velocity.copy()
     result[pulled] = cap_speed(velocity[pulled] + max_speed * offset[pulled] / distance[pulled, None], max_speed)
     return result
+
+
+REJOIN_GIVE_UP_S = 10.0
+"""A pull toward a lost neighbour that has not brought it ``REJOIN_PROGRESS_M`` closer in this
+long [s] is given up (``RejoinProgress``)."""
+REJOIN_PROGRESS_M = 0.25
+
+
+@dataclass
+class RejoinProgress:
+    """Whether pulling toward a lost neighbour still brings it closer: the closest distance
+    [m] to each one pulled toward so far and the tick it was reached. A neighbour that
+    cannot be reached (behind a wall the detour cannot round, or further than this robot's
+    own links let it go) would otherwise pull forever, and the robot's group would never
+    meet its own centroid. ``give_up_ticks`` ticks without ``progress_m`` of approach: give
+    up (the runtime forgets that it was lost; a link to it formed again and lost again
+    starts anew)."""
+
+    give_up_ticks: int
+    progress_m: float = REJOIN_PROGRESS_M
+    closest_m: dict[str, float] = field(default_factory=dict)
+    closest_tick: dict[str, int] = field(default_factory=dict)
+
+    def keep_pulling(self, neighbour: str, tick: int, distance_m: float) -> bool:
+        """Record the distance to ``neighbour`` at ``tick``; False once it came no
+        ``progress_m`` closer than its closest in ``give_up_ticks`` ticks."""
+        closest = self.closest_m.get(neighbour)
+        if closest is None or distance_m <= closest - self.progress_m:
+            self.closest_m[neighbour], self.closest_tick[neighbour] = distance_m, tick
+            return True
+        return tick - self.closest_tick[neighbour] < self.give_up_ticks
+
+    def forget(self, neighbour: str) -> None:
+        """Start anew with ``neighbour`` (linked again, given up, or no longer the one pulled
+        toward: only time spent pulling toward it counts)."""
+        self.closest_m.pop(neighbour, None)
+        self.closest_tick.pop(neighbour, None)
 
 
 def decide(views: LocalViews, settings: ControllerSettings, rejoin_toward: np.ndarray | None = None) -> np.ndarray:

@@ -22,7 +22,9 @@ Safety rules applied here (decisions stay in ``agent.brain``):
 - such a lost neighbour heard again but out of link range (a partition that healed after
   the two groups moved apart) -> with the guard on, the law's command also pulls toward
   the nearest one (``agent.brain.rejoin_velocity``; logged ``rejoin``) until a link to it
-  forms again (``rejoined``): else two groups that met apart would stay apart;
+  forms again (``rejoined``): else two groups that met apart would stay apart; a pull that
+  brought it no 0.25 m closer in 10 s is given up (``rejoin_given_up``,
+  ``agent.brain.RejoinProgress``): that neighbour cannot be reached from here;
 - before the first move the robot asks the swarm's latched nodes (``query_estop_latch``):
   a robot restarted during an e-stop starts stopped;
 - nothing a neighbour sends can raise out of the loop (the transport validates; a failing
@@ -44,7 +46,7 @@ from typing import Any, Callable, Iterable, Protocol
 
 import numpy as np
 
-from agent.brain import braking_reach, decide, holding_velocity
+from agent.brain import REJOIN_GIVE_UP_S, RejoinProgress, braking_reach, decide, holding_velocity
 from agent.clock import RobotClock
 from agent.config import AgentConfig
 from agent.drive import Drive
@@ -160,6 +162,7 @@ class AgentRuntime:
         """Neighbours declared dead while linked, not linked again yet."""
         self._rejoining: str | None = None
         self._rejoin_max_age_ticks = 2 * config.beacon_every_ticks + 2
+        self._rejoin_progress = RejoinProgress(give_up_ticks=max(1, round(REJOIN_GIVE_UP_S / config.tick_s)))
         self.death = DeathWatch(config.dead_after_s, self.logger)
         self.startup = StartUp(config.id, config.startup_ticks, self.logger)
         self.following = Following(transport, self.settings, config.tick_s, config.beacon_every_ticks,
@@ -352,11 +355,20 @@ class AgentRuntime:
         forgotten (``rejoined``); ``rejoin`` is logged when the one pulled toward changes."""
         for j in sorted(self.lost & self.links):
             self.lost.discard(j)
+            self._rejoin_progress.forget(j)
             log_event(self.logger, logging.INFO, "rejoined", tick=tick, neighbour=j)
         distances = {j: float(np.linalg.norm(np.asarray(states[j][0].pos) - position)) for j in self.lost
                      if j in states and j not in self.death.dead
                      and tick - states[j][0].tick <= self._rejoin_max_age_ticks}
         nearest = min(distances, key=lambda j: (distances[j], j)) if distances else None
+        if self._rejoining is not None and nearest != self._rejoining:
+            self._rejoin_progress.forget(self._rejoining)
+        if nearest is not None and not self._rejoin_progress.keep_pulling(nearest, tick, distances[nearest]):
+            self.lost.discard(nearest)  # no closer in REJOIN_GIVE_UP_S: unreachable from here
+            self._rejoin_progress.forget(nearest)
+            log_event(self.logger, logging.WARNING, "rejoin_given_up", tick=tick, neighbour=nearest,
+                      distance_m=round(distances[nearest], 3))
+            nearest = None
         if nearest != self._rejoining:
             if nearest is not None:
                 log_event(self.logger, logging.INFO, "rejoin", tick=tick, neighbour=nearest,

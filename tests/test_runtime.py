@@ -583,6 +583,56 @@ def test_a_lost_neighbour_heard_again_out_of_range_is_pulled_back_in_and_linked_
     assert events[0]["neighbour"] == "b" and events[0]["distance_m"] > 5.0 and events[1]["tick"] == linked_at
 
 
+def test_a_pull_toward_a_lost_neighbour_out_of_reach_is_given_up_and_the_group_meets_again(log_lines):
+    # a is linked to b and c; b goes silent, is declared dead and heard again 8 m from c
+    # (r = 4 m). The guard keeps a's link to c, so a can never come within range of b:
+    # without a give-up, a would pull toward b forever instead of meeting c.
+    from agent.brain import REJOIN_GIVE_UP_S
+
+    config = make_config(controller={"law": "fast", "gain": 1.0, "max_speed": 1.0, "guard": True, "max_accel": 2.0})
+    runtime, transport, clock, hal = make_runtime(config)
+
+    def answers(tick: int) -> None:
+        transport.put("c", tick, (-2.0, 0.0), ("a",))
+        if tick <= 3:
+            transport.put("b", tick, (2.0, 0.0), ("a",))
+
+    transport.on_wait = answers
+    steps(runtime, clock, range(0, 4))
+    assert runtime.links == {"b", "c"}
+    tick = 4
+    while "b" not in runtime.death.dead:
+        steps(runtime, clock, [tick])
+        tick += 1
+    assert runtime.lost == {"b"} and runtime.links == {"c"}
+
+    def answers_again(t: int) -> None:
+        transport.put("c", t, (-2.0, 0.0), ("a",))
+        transport.put("b", t, (6.0, 0.0), ())
+
+    transport.on_wait = answers_again
+    pulled_from = tick
+    reports = steps(runtime, clock, range(tick, tick + int(REJOIN_GIVE_UP_S / 0.1) + 60))
+    events = [e for e in log_lines() if e["event"] in ("rejoin", "rejoined", "rejoin_given_up")]
+    assert [e["event"] for e in events] == ["rejoin", "rejoin_given_up"], events
+    given_up = events[1]["tick"]
+    assert given_up - pulled_from >= REJOIN_GIVE_UP_S / 0.1  # not before 10 s of pulling
+    assert all("c" in r.links for r in reports) and runtime.lost == set()
+    assert hal.read().x_m < -1.0  # pulled no more: a went back to meet c
+
+
+def test_rejoin_progress_gives_up_only_after_the_window_without_approach():
+    from agent.brain import RejoinProgress
+
+    progress = RejoinProgress(give_up_ticks=10, progress_m=0.25)
+    assert all(progress.keep_pulling("b", tick, 6.0 - 0.3 * tick) for tick in range(20))  # coming closer
+    assert all(progress.keep_pulling("b", tick, 0.3) for tick in range(20, 29))  # 9 ticks at the closest
+    assert not progress.keep_pulling("b", 29, 0.3)  # the 10th: given up
+    assert progress.keep_pulling("b", 29, 0.04)  # 0.26 m closer: pulling again
+    progress.forget("b")
+    assert progress.keep_pulling("b", 100, 5.0)  # forgotten: a new window
+
+
 def test_a_lost_neighbour_pulls_nothing_without_the_guard():
     runtime, transport, clock, hal = make_runtime()  # paper law, guard off
     follow(transport, "b", (2.0, 0.0), until=3)
