@@ -241,6 +241,28 @@ class LinkSets(NamedTuple):
     cone_offset: np.ndarray
 
 
+def _shared_disks(own: np.ndarray, known: np.ndarray, known_velocity: np.ndarray | None, age: np.ndarray,
+                  own_speed: np.ndarray, comm_range: float, margin: float, max_speed: float, tick_s: float,
+                  max_accel: float) -> tuple[np.ndarray, ...]:
+    """The shared reach disks of links (module docstring, Links), shrunk by staleness, link by
+    link: owners at ``own`` (E, 2) [m] with speeds ``own_speed`` (E,) [m/s], their neighbours'
+    states ``known`` (E, 2) [m] and ``known_velocity`` (E, 2) [m/s] ``age`` (E,) ticks old.
+    Returns (other: where j may be now, drift: within how far of it [m], offset: other - own,
+    distance: |offset|, reach_own: beta_i, center, radius)."""
+    # where j may be now: within drift of other (V a h, or tighter with the acceleration limit)
+    other_speed = None if known_velocity is None else norm_rows(known_velocity)
+    other, drift = stale_estimate(known, known_velocity, age, max_speed, max_accel, tick_s, speed=other_speed)
+    offset = other - own
+    distance = _norm(offset)
+    reach_own = braking_travel(own_speed, max_accel, tick_s)
+    reach_other = braking_travel(_speed_bound(known_velocity, age, max_speed, max_accel, tick_s,
+                                              speed=other_speed), max_accel, tick_s)
+    center = 0.5 * (own + other)
+    radius = np.maximum(0.5 * (distance - drift) + reach_own,
+                        0.5 * (comm_range - 2.0 * margin + reach_own - reach_other)) - 0.5 * drift
+    return other, drift, offset, distance, reach_own, center, radius
+
+
 def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: float, tick_s: float,
                max_accel: float = math.inf) -> LinkSets:
     """One constraint per directed link: the shared reach disk, shrunk by staleness; the ray
@@ -249,18 +271,11 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     owner = views.link_owner
     own = take_rows(views.position, owner)
     age = views.ages().astype(float)
-    # where j may be now: within drift of other (V a h, or tighter with the acceleration limit)
-    other_speed = None if views.link_velocity is None else norm_rows(views.link_velocity)
-    other, drift = stale_estimate(views.link_position, views.link_velocity, age, max_speed, max_accel, tick_s,
-                                  speed=other_speed)
-    distance, toward = unit(other - own)
     own_speed = take_rows(_norm(views.own_velocity()), owner)
-    reach_own = braking_travel(own_speed, max_accel, tick_s)
-    reach_other = braking_travel(_speed_bound(views.link_velocity, age, max_speed, max_accel, tick_s,
-                                              speed=other_speed), max_accel, tick_s)
-    center = 0.5 * (own + other)
-    radius = np.maximum(0.5 * (distance - drift) + reach_own,
-                        0.5 * (comm_range - 2.0 * margin + reach_own - reach_other)) - 0.5 * drift
+    other, drift, offset, distance, reach_own, center, radius = _shared_disks(
+        own, views.link_position, views.link_velocity, age, own_speed, comm_range, margin, max_speed, tick_s,
+        max_accel)
+    toward = unit(offset, distance)[1]
     reach = np.empty(owner.shape[0])  # np.ones without its Python-level wrapper
     reach.fill(1.0)
     outside = (radius <= 0) | (0.5 * distance + reach_own > radius)
@@ -571,21 +586,40 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     return slack
 
 
+def _rows_of_robots(views: LocalViews, robots: np.ndarray, owner: np.ndarray,
+                    renumber: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (in order) of ``owner`` (the owners of one kind of views row) that belong to
+    the robots ``robots`` (sorted), and each row's robot renumbered 0..k-1 in that order;
+    the link rows by the law's link groups when it computed them. ``renumber``: robot ->
+    its number or -1 (N,), when the caller has it already."""
+    if owner is views.link_owner:
+        groups = views.link_groups(compute=False)  # the law's, when it computed them
+        if groups is not None:
+            return groups.rows_of(robots)
+    if renumber is None:
+        renumber = _renumbering(views.robot_count, robots)
+    number = take_rows(renumber, owner)
+    rows = (number >= 0).nonzero()[0]
+    return rows, take_rows(number, rows)
+
+
+def _renumbering(robot_count: int, robots: np.ndarray) -> np.ndarray:
+    renumber = np.full(robot_count, -1, dtype=np.intp)
+    renumber[robots] = np.arange(robots.shape[0])
+    return renumber
+
+
 def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
     """The views of the robots ``robots`` (sorted) alone, renumbered 0..k-1 in that order."""
-    renumber = np.full(views.robot_count, -1, dtype=np.intp)
-    renumber[robots] = np.arange(robots.shape[0])
+    renumber = _renumbering(views.robot_count, robots)
 
     def rows_of(owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        number = take_rows(renumber, owner)
-        rows = (number >= 0).nonzero()[0]
-        return rows, take_rows(number, rows)
+        return _rows_of_robots(views, robots, owner, renumber)
 
     def pick(values: np.ndarray | None, rows: np.ndarray) -> np.ndarray | None:
         return None if values is None else take_rows(values, rows)
 
-    groups = views.link_groups(compute=False)  # the law's, when it computed them
-    link, link_owner = rows_of(views.link_owner) if groups is None else groups.rows_of(robots)
+    link, link_owner = rows_of(views.link_owner)
     obstacle, obstacle_owner = rows_of(views.obstacle_owner)
     body, body_owner = rows_of(views.body_owner)
     return LocalViews(
@@ -596,6 +630,59 @@ def _robot_views(views: LocalViews, robots: np.ndarray) -> LocalViews:
         body_owner=body_owner, body_position=take_rows(views.body_position, body),
         body_age_ticks=pick(views.body_age_ticks, body), velocity=pick(views.velocity, robots),
         link_velocity=pick(views.link_velocity, link), body_velocity=pick(views.body_velocity, body),
+    )
+
+
+def _with_slack_links(views: LocalViews, sets: Constraints, slack: np.ndarray, robots: np.ndarray,
+                      settings: "ControllerSettings") -> Constraints:
+    """``constraints(_robot_views(views, robots), settings)`` (the liveness candidates' sets)
+    from ``sets``, the constraints of ``views`` without its slack links (``slack`` (E,),
+    ``slack_links``): the robots' constraints of ``sets`` (``subset``) with the shared disks of
+    their slack links (``_shared_disks``, as ``link_disks`` computes them) put back in their
+    places among the binding links' disks. Every constraint is computed link by link (or
+    obstacle, body, robot) and each robot's keep the order they have in its own views, so the
+    result is the same, array for array; it saves a second ``link_disks`` and ``_robot_views``
+    (a slack link's disk needs none of the ray set, handshake and cone work). A slack link is
+    confirmed and its owner's reach disk lies inside its shared disk (``slack_links``): should
+    one not be, the robots' constraints are computed afresh."""
+    link, link_number = _rows_of_robots(views, robots, views.link_owner)
+    is_slack = take_rows(slack, link)
+    slack_at = is_slack.nonzero()[0]
+    chosen = subset(sets, robots)
+    if not slack_at.size:
+        return chosen
+    rows = take_rows(link, slack_at)
+    owner = take_rows(views.link_owner, rows)
+    own = take_rows(views.position, owner)
+    # link_disks of those links alone: the shared disk of each (neither a ray set nor one that
+    # holds, confirmed)
+    _, _, _, distance, reach_own, slack_center, slack_radius = _shared_disks(
+        own, take_rows(views.link_position, rows),
+        None if views.link_velocity is None else take_rows(views.link_velocity, rows),
+        take_rows(views.ages(), rows).astype(float), _norm(take_rows(views.own_velocity(), owner)),
+        settings.comm_range, settings.margin, settings.max_speed, settings.tick_s, settings.max_accel)
+    outside = (slack_radius <= 0) | (0.5 * distance + reach_own > slack_radius)
+    if outside.any() or not take_rows(views.confirmed(), rows).all():  # pragma: no cover - not seen
+        return constraints(_robot_views(views, robots), settings)
+    slack_reach = np.empty(rows.shape[0])
+    slack_reach.fill(1.0)
+    binding_at = (~is_slack).nonzero()[0]
+    count = link.shape[0]
+    kept = binding_at.shape[0]  # the chosen disks: the robots' binding links in order, then their speed caps
+    center = np.empty((count + chosen.disk_owner.shape[0] - kept, 2))
+    radius = np.empty(center.shape[0])
+    reach = np.empty(center.shape[0])
+    for merged, binding_values, slack_values in ((center, chosen.disk_center, slack_center),
+                                                 (radius, chosen.disk_radius, slack_radius),
+                                                 (reach, chosen.disk_reach, slack_reach)):
+        put_rows(merged, binding_at, binding_values[:kept])
+        put_rows(merged, slack_at, slack_values)
+        merged[count:] = binding_values[kept:]
+    return Constraints(
+        disk_owner=np.concatenate([link_number, chosen.disk_owner[kept:]]), disk_center=center,
+        disk_radius=radius, disk_reach=reach, plane_owner=chosen.plane_owner, plane_normal=chosen.plane_normal,
+        plane_offset=chosen.plane_offset, plane_reach=chosen.plane_reach, hold=chosen.hold,
+        blocking_owner=chosen.blocking_owner,
     )
 
 
@@ -615,10 +702,11 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     if views.link_owner.shape[0] < SLACK_SPLIT_LINKS:
         sets = constraints(views, settings)
         return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
-    binding = (~slack_links(views, settings)).nonzero()[0]
+    slack = slack_links(views, settings)
+    binding = (~slack).nonzero()[0]
     sets = constraints(views.with_link_rows(binding, with_groups=False), settings)  # no sums over links
 
     def all_constraints(robots: np.ndarray) -> Constraints:
-        return constraints(_robot_views(views, robots), settings)
+        return _with_slack_links(views, sets, slack, robots, settings)
 
     return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints)

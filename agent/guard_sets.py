@@ -68,9 +68,10 @@ class Constraints:
         return np.zeros(self.plane_owner.shape[0]) if self.plane_reach is None else self.plane_reach
 
 
-def unit(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row norms and unit rows; a zero row gets the unit vector (1, 0)."""
-    norm = _norm(vectors)
+def unit(vectors: np.ndarray, norm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Row norms and unit rows; a zero row gets the unit vector (1, 0). ``norm``: the row
+    norms (``norm_rows(vectors)``) when the caller has them already."""
+    norm = _norm(vectors) if norm is None else norm
     safe = np.where(norm > 0, norm, 1.0)
     unit = np.empty((norm.shape[0], 2))
     np.divide(vectors[:, 0], safe, out=unit[:, 0])

@@ -565,3 +565,37 @@ def test_slack_links_in_place_is_the_version_before_bit_for_bit(seed, robot_coun
     got = guard.slack_links(views, s)
     expected = _slack_links_as_was(views, s)
     assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), robot_count=st.integers(2, 60), accel=st.floats(0.3, 5.0),
+       body_radius=st.sampled_from([0.0, 0.25]), stretch=st.sampled_from([1.0, 1.6]), grouped=st.booleans(),
+       wrong_slack=st.booleans())
+def test_liveness_sets_from_the_binding_sets_are_the_robots_own_constraints(seed, robot_count, accel, body_radius,
+                                                                            stretch, grouped, wrong_slack):
+    """guard._with_slack_links (the robots' constraints of the sets without slack links, their
+    slack links' shared disks put back in place) gives, array for array (dtype and order
+    too), the constraints of the robots' own views (``constraints(_robot_views(...))``), with
+    link groups computed or not, bodies or not; and so does its fallback when a link it is
+    told is slack is not (a ray set, one that holds or one not confirmed)."""
+    rng = np.random.default_rng(seed)
+    s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel,
+                           robot_radius=body_radius)
+    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
+    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
+                          "link_position": views.link_position * stretch})
+    if body_radius:
+        views = LocalViews(**{**views.__dict__, "body_owner": views.link_owner, "body_position": views.link_position,
+                              "body_age_ticks": views.link_age_ticks, "body_velocity": views.link_velocity})
+    if grouped:
+        views.link_groups()
+    slack = guard.slack_links(views, s)
+    if wrong_slack:  # some binding links called slack too
+        slack = slack | (rng.random(slack.shape[0]) < 0.2)
+    sets = guard.constraints(views.with_link_rows((~slack).nonzero()[0], with_groups=False), s)
+    robots = np.flatnonzero(rng.random(robot_count) < rng.uniform(0.1, 1.0))
+    got = guard._with_slack_links(views, sets, slack, robots, s)
+    expected = guard.constraints(guard._robot_views(views, robots), s)
+    for name in expected.__dataclass_fields__:
+        value, want = getattr(got, name), getattr(expected, name)
+        assert value.dtype == want.dtype and value.shape == want.shape and value.tobytes() == want.tobytes(), name
