@@ -123,8 +123,11 @@ def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray)
 
 def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``_disk_interval`` for callers that silence invalid, divide and overflow warnings already."""
-    p1_sq = dot_rows(p1, p1)
-    p0_sq = dot_rows(p0, p0)
+    # |p1|^2 and |p0|^2 as dot_rows less its trailing + 0.0: a sum of two squares is never -0
+    squares = p1 * p1
+    p1_sq = squares[:, 0] + squares[:, 1]
+    squares = p0 * p0
+    p0_sq = squares[:, 0] + squares[:, 1]
     f0 = np.sqrt(p0_sq) - a
     f1 = _norm(p0 + p1) + b - a
     qa = p1_sq - b * b
@@ -138,9 +141,9 @@ def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.nd
     second = np.where(linear, first, qc / t)
     real = (disc >= 0) | linear
     floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
-    # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1]
-    valid_first = np.isfinite(first) & real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
-    valid_second = np.isfinite(second) & real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
+    # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1] (so finite)
+    valid_first = real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
+    valid_second = real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
     low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
     high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
     start_in, end_in = f0 <= 0, f1 <= 0

@@ -840,3 +840,32 @@ def test_segment_fraction_is_the_plain_search_bit_for_bit(seed, robots, knees, a
     expected = _segment_fraction_as_was(position, start, end, sets, tick, accel)
     for a, b in zip(got, expected):
         assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 60))
+def test_disk_interval_is_the_version_before_bit_for_bit(seed, rows):
+    """agent.guard_sets._disk_interval (|p0|^2 and |p1|^2 without dot_rows' + 0.0, the roots'
+    finiteness implied by 0 <= s <= 1) gives the very intervals of the version before, for
+    random rows and rows with zero, signed-zero, tangent (qa = 0), infinite and NaN parts."""
+    rng = np.random.default_rng(seed)
+    p0 = rng.normal(size=(rows, 2)) * rng.choice([1e-6, 1.0, 1e3], size=(rows, 1))
+    p1 = rng.normal(size=(rows, 2)) * rng.choice([0.0, 1e-6, 1.0], size=(rows, 1))
+    a = rng.normal(size=rows) * rng.choice([0.0, 1.0, 10.0], size=rows)
+    b = np.abs(rng.normal(size=rows)) * rng.choice([0.0, 1.0], size=rows)
+    special = rng.random(rows) < 0.3
+    b = np.where(special & (rng.random(rows) < 0.5), np.linalg.norm(p1, axis=1), b)  # qa = 0: the linear case
+    a = np.where(special & (rng.random(rows) < 0.3), np.linalg.norm(p0, axis=1), a)  # start on the boundary
+    odd = [0.0, -0.0, np.inf, -np.inf, np.nan, 1e300, 1e-300]
+    for values in (p0, p1):
+        flat = values.reshape(-1)
+        hit = rng.random(flat.shape[0]) < 0.1
+        flat[hit] = rng.choice(odd, size=int(hit.sum()))
+    for values in (a, b):
+        hit = rng.random(rows) < 0.1
+        values[hit] = rng.choice(odd, size=int(hit.sum()))
+    with np.errstate(all="ignore"):
+        got = guard_sets._disk_interval(p0, p1, a, b)
+        expected = _disk_interval_as_was(p0, p1, a, b)
+    for value, want in zip(got, expected):
+        assert value.shape == want.shape and value.dtype == want.dtype and value.tobytes() == want.tobytes()
