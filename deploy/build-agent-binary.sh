@@ -58,8 +58,11 @@ tar -C "$REPO" -c \
     --exclude=./.hypothesis --exclude=./.pytest_cache --exclude=./docs . |
     tar -C "$TMP" -x
 mkdir -p "$(dirname "$OUT")"
+# --jobs 1: one resolve at a time. With two CPython 3.11 on the build host (the system's and
+# a pyenv one) pex resolves for both in parallel, and once (2026-12-17) a wheel vanished
+# from its download cache under the other resolve (FileNotFoundError in pip's copy).
 args=("$TMP" -e agent.cli:main -o "$OUT.tmp" --python-shebang "$SHEBANG"
-      --constraints "$REPO/deploy/robot-constraints.txt" --use-pip-config --no-compile)
+      --constraints "$REPO/deploy/robot-constraints.txt" --use-pip-config --no-compile --jobs 1)
 if [[ -n "$ARCH" ]]; then
     # What CPython 3.11 on that CPU and glibc accepts: pex resolves for exactly these tags.
     "$PYTHON" - "$ARCH" "${GLIBC#2.}" "$TMP/platform.json" <<'PY' || die "cannot write the platform file (needs packaging)"
