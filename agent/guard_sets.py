@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.control import braking_travel
-from agent.views import dot_rows, norm_rows, put_rows, scale_rows, take_rows
+from agent.views import dot_rows, norm_rows, put_rows, scale_rows, squared_norm_rows, take_rows
 
 # Numerical slack [m]: targets are placed this far inside each constraint so round-off can
 # never put a robot on or beyond a boundary (and d < r stays strict with margin = 0).
@@ -123,11 +123,8 @@ def _disk_interval(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray)
 
 def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``_disk_interval`` for callers that silence invalid, divide and overflow warnings already."""
-    # |p1|^2 and |p0|^2 as dot_rows less its trailing + 0.0: a sum of two squares is never -0
-    squares = p1 * p1
-    p1_sq = squares[:, 0] + squares[:, 1]
-    squares = p0 * p0
-    p0_sq = squares[:, 0] + squares[:, 1]
+    # |p1|^2 and |p0|^2: dot_rows less its trailing + 0.0 (a sum of two squares is never -0)
+    p1_sq, p0_sq = squared_norm_rows(p1), squared_norm_rows(p0)
     f0 = np.sqrt(p0_sq) - a
     f1 = _norm(p0 + p1) + b - a
     qa = p1_sq - b * b
@@ -183,6 +180,11 @@ def segment_fraction(position: np.ndarray, start: np.ndarray, end: np.ndarray, s
         return _segment_fraction_quiet(position, start, end, sets, tick_s, max_accel)
 
 
+def _with_rows(arrays: tuple[np.ndarray, ...], extra: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Each array of ``arrays`` with the rows of its ``extra`` counterpart appended."""
+    return tuple(np.concatenate([array, more]) for array, more in zip(arrays, extra))
+
+
 def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.ndarray, sets: Constraints,
                             tick_s: float, max_accel: float) -> tuple[np.ndarray, np.ndarray]:
     n = position.shape[0]
@@ -222,16 +224,13 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
             split_o, knee_o = take_rows(split, o), take_rows(knee, o)
             cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
+            pieces = (p0, p1, radius - reach * take_rows(offset, o), reach * take_rows(slope, o))
+            if cut.size:  # the pieces before the knee, in the same batch (beta = 0 there)
+                pieces = _with_rows(pieces, (take_rows(p0, cut), take_rows(p1, cut), take_rows(radius, cut),
+                                             np.zeros(cut.size)))
+            low, high = _disk_interval_quiet(*pieces)
             if cut.size:
-                low, high = _disk_interval_quiet(np.concatenate([p0, take_rows(p0, cut)]),
-                                                 np.concatenate([p1, take_rows(p1, cut)]),
-                                                 np.concatenate([radius - reach * take_rows(offset, o),
-                                                                 take_rows(radius, cut)]),
-                                                 np.concatenate([reach * take_rows(slope, o), np.zeros(cut.size)]))
                 low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
-            else:
-                low, high = _disk_interval_quiet(p0, p1, radius - reach * take_rows(offset, o),
-                                                 reach * take_rows(slope, o))
             low = np.where(split_o, np.maximum(low, knee_o), low)
             if cut.size:
                 first_high = np.minimum(first_high, take_rows(knee_o, cut))
@@ -252,13 +251,12 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
             offset_o, split_o, knee_o = take_rows(offset, o), take_rows(split, o), take_rows(knee, o)
             cut = (split_o & (reach > 0)).nonzero()[0]
             count = active.size
+            pieces = (n0 + reach * offset_o, n1 + reach * (offset_o + take_rows(slope, o)))
             if cut.size:
-                low, high = _plane_interval_quiet(np.concatenate([n0 + reach * offset_o, take_rows(n0, cut)]),
-                                                  np.concatenate([n1 + reach * (offset_o + take_rows(slope, o)),
-                                                                  take_rows(n1, cut)]))
+                pieces = _with_rows(pieces, (take_rows(n0, cut), take_rows(n1, cut)))
+            low, high = _plane_interval_quiet(*pieces)
+            if cut.size:
                 low, high, first_low, first_high = low[:count], high[:count], low[count:], high[count:]
-            else:
-                low, high = _plane_interval_quiet(n0 + reach * offset_o, n1 + reach * (offset_o + take_rows(slope, o)))
             low = np.where(split_o, np.maximum(low, knee_o), low)
             if cut.size:
                 first_high = np.minimum(first_high, take_rows(knee_o, cut))
