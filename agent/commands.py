@@ -19,8 +19,8 @@ when none did.
 """
 from __future__ import annotations
 
-import contextlib
 import argparse
+import contextlib
 import logging
 import signal
 import socket

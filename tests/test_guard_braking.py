@@ -490,26 +490,33 @@ def test_slack_links_squared_test_is_the_bound_up_to_its_reserve(seed, robot_cou
     bound itself (random scenes, links stretched toward r)."""
     rng = np.random.default_rng(seed)
     s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel)
-    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
-    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
-                          "link_position": views.link_position * stretch})
     # some links moved to about the length at which they stop being slack (within 1 mm, 1 um, 1e-13 m)
-    _, bound, limit = _slack_links_plain(views, s)
-    length = np.linalg.norm(views.link_position - views.position[views.link_owner], axis=1)
-    edge = np.flatnonzero(rng.random(length.shape[0]) < 0.3)
-    target = np.maximum(length[edge] + 2.0 * (limit - bound[edge]), 0.0) \
-        + rng.choice([1e-3, 1e-6, 1e-13], size=edge.size) * rng.uniform(-1.0, 1.0, size=edge.size)
-    direction = rng.normal(size=(edge.size, 2))
-    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
-    known = views.link_position.copy()
-    known[edge] = views.position[views.link_owner[edge]] + np.maximum(target, 0.0)[:, None] * direction
-    views = LocalViews(**{**views.__dict__, "link_position": known})
+    views = _links_near_their_slack_edge(rng, robot_count, s, stretch, [1e-3, 1e-6, 1e-13])
     got = guard.slack_links(views, s)
     expected, bound, limit = _slack_links_plain(views, s)
     assert got.dtype == bool and got.shape == expected.shape
     assert not np.any(got & ~expected)
     differ = np.flatnonzero(got != expected)
     assert np.all(views.ages()[differ] == 0) and np.all(bound[differ] > limit - 2 * guard.SLACK_RESERVE_M - 1e-14)
+
+
+def _links_near_their_slack_edge(rng: np.random.Generator, robot_count: int, s: ControllerSettings, stretch: float,
+                                 jitters_m: list[float]) -> LocalViews:
+    """Random link views stretched by ``stretch``, about 30 % of their links moved to the length
+    at which they stop being slack by the plain bound, give or take one of ``jitters_m`` [m]."""
+    views = _random_link_views(rng, robot_count, s.max_speed, s.max_accel, s.tick_s)
+    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
+                          "link_position": views.link_position * stretch})
+    _, bound, limit = _slack_links_plain(views, s)
+    length = np.linalg.norm(views.link_position - views.position[views.link_owner], axis=1)
+    edge = np.flatnonzero(rng.random(length.shape[0]) < 0.3)
+    target = np.maximum(length[edge] + 2.0 * (limit - bound[edge]), 0.0) \
+        + rng.choice(jitters_m, size=edge.size) * rng.uniform(-1.0, 1.0, size=edge.size)
+    direction = rng.normal(size=(edge.size, 2))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
+    known = views.link_position.copy()
+    known[edge] = views.position[views.link_owner[edge]] + np.maximum(target, 0.0)[:, None] * direction
+    return LocalViews(**{**views.__dict__, "link_position": known})
 
 
 def _slack_links_as_was(views: LocalViews, s: ControllerSettings) -> np.ndarray:
@@ -549,19 +556,7 @@ def test_slack_links_in_place_is_the_version_before_bit_for_bit(seed, robot_coun
     edge of their room included."""
     rng = np.random.default_rng(seed)
     s = ControllerSettings(law="fast", guard=True, max_speed=1.0, tick_s=0.1, margin=0.01, max_accel=accel)
-    views = _random_link_views(rng, robot_count, s.max_speed, accel, s.tick_s)
-    views = LocalViews(**{**views.__dict__, "position": views.position * stretch,
-                          "link_position": views.link_position * stretch})
-    _, bound, limit = _slack_links_plain(views, s)
-    length = np.linalg.norm(views.link_position - views.position[views.link_owner], axis=1)
-    edge = np.flatnonzero(rng.random(length.shape[0]) < 0.3)
-    target = np.maximum(length[edge] + 2.0 * (limit - bound[edge]), 0.0) \
-        + rng.choice([1e-6, 1e-13, 0.0], size=edge.size) * rng.uniform(-1.0, 1.0, size=edge.size)
-    direction = rng.normal(size=(edge.size, 2))
-    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
-    known = views.link_position.copy()
-    known[edge] = views.position[views.link_owner[edge]] + np.maximum(target, 0.0)[:, None] * direction
-    views = LocalViews(**{**views.__dict__, "link_position": known})
+    views = _links_near_their_slack_edge(rng, robot_count, s, stretch, [1e-6, 1e-13, 0.0])
     got = guard.slack_links(views, s)
     expected = _slack_links_as_was(views, s)
     assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()

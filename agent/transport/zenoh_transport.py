@@ -507,12 +507,12 @@ class Heard:
     50 us a call in the agent, three calls a tick). True if that cannot be told."""
 
     def __init__(self, publisher: zenoh.Publisher, entities: list[Any]) -> None:
-        self.now = True
+        self.now = True  # stays so if Zenoh cannot tell
         try:
             entities.append(publisher.declare_matching_listener(self._changed))
             self.now = bool(publisher.matching_status.matching)  # after the listener: no change missed
         except Exception:
-            self.now = True
+            pass
 
     def _changed(self, status: zenoh.MatchingStatus) -> None:  # a Zenoh thread
         try:
