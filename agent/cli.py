@@ -221,6 +221,9 @@ def _launch(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", type=Path, metavar="DIR",
                         help="write trajectory and velocity figures (needs --mcap or records one)")
     parser.add_argument("--multicast", action="store_true", help="find peers by multicast scouting instead of explicit ports")
+    parser.add_argument("--router", action="store_true",
+                        help="start one tether router on loopback; every agent and the monitor its Zenoh client (one "
+                             "session each instead of a full mesh; datagram states still go agent to agent)")
     parser.add_argument("--startup", type=float, metavar="S", help="wall seconds from launch to tick 0 (default: from the robot count)")
     parser.add_argument("--timeout", type=float, metavar="S",
                         help="give up after S wall seconds (default: duration / time scale + startup + 30)")

@@ -105,6 +105,9 @@ def run_robot(config: AgentConfig, logger: logging.Logger, *, max_ticks: int | N
             transport.open()
         except ValueError as error:
             raise InputError(f"transport: {error}") from None
+        zenoh = config.transport  # what this agent joined, for whoever reads the log
+        log_event(logger, logging.INFO, "zenoh_open", mode=zenoh.mode, connect=list(zenoh.connect),
+                  listen=list(zenoh.listen), multicast_scouting=zenoh.multicast_scouting)
         resources.callback(hal.stop)  # last in, first out: the wheels stop before anything closes
         runtime = AgentRuntime(config, transport, hal, logger=logger)
         if on_runtime is not None:

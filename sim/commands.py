@@ -89,7 +89,7 @@ def run_launch(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     settings = LaunchSettings(
         drop=args.drop, time_scale=args.time_scale, swarm=args.swarm, mcap_path=args.mcap,
-        record=args.plot is not None, multicast=args.multicast, startup_s=args.startup, timeout_s=args.timeout,
+        record=args.plot is not None, multicast=args.multicast, router=args.router, startup_s=args.startup, timeout_s=args.timeout,
         log_dir=args.log_dir, start_drives=not args.no_drives, show_progress=not args.quiet,
         foxglove_port=args.foxglove, insecure=args.insecure, cpu_latency_us=args.cpu_latency_us,
     )

@@ -1,7 +1,7 @@
 """`tether launch SCENARIO`: one agent process per robot plus a monitor, on this machine.
 
     tether launch SCENARIO [--json OUT] [--mcap FILE] [--drop P] [--time-scale X] [--swarm NAME] [--plot DIR]
-        [--cpu-latency-us US]
+        [--cpu-latency-us US] [--router | --multicast]
 
 :func:`launch` does it (the command, ``sim.commands.run_launch``, reads the options and
 prints the summary).
@@ -10,7 +10,10 @@ Every agent is a real ``tether agent --scenario FILE --id ID`` process; they mee
 on loopback. By default each process listens on its own 127.0.0.1 TCP port and connects to
 all the others, with multicast scouting off, so concurrent launches on one host never hear each
 other, and the agents send their states to each other as UDP datagrams on the same port
-numbers (``--multicast`` uses scouting instead, and states over Zenoh). All agents share one ``t0`` (a few seconds
+numbers (``--multicast`` uses scouting instead, and states over Zenoh). With ``--router`` the
+launcher also starts one ``tether router`` on loopback and every agent and the monitor are its
+Zenoh clients (one session each instead of N, as a router per host or the Compose deployment
+runs; the datagram states still go straight between the agents). All agents share one ``t0`` (a few seconds
 ahead, so discovery completes before tick 0) and one time scale.
 
 The launcher waits until the monitor reports rendezvous (or the scenario's duration in robot
@@ -118,7 +121,8 @@ class LaunchSettings:
         wall clock. swarm: swarm name (None: the scenario's name plus a unique suffix).
     mcap_path: record every message there; record: record even without a path (into the
         launch's work directory, for figures). multicast: find peers by multicast scouting
-        instead of explicit loopback ports. startup_s: wall seconds from launch to tick 0
+        instead of explicit loopback ports. router: one ``tether router`` on loopback, every
+        agent and the monitor its Zenoh client (not with multicast). startup_s: wall seconds from launch to tick 0
         (None: from the robot and drive counts). timeout_s: give up after this many wall
         seconds (None: duration / time scale + startup + 30). log_dir: keep each process's
         log there (None: the work directory). start_drives: start simulated drives for
@@ -134,6 +138,7 @@ class LaunchSettings:
     mcap_path: Path | None = None
     record: bool = False
     multicast: bool = False
+    router: bool = False
     startup_s: float | None = None
     timeout_s: float | None = None
     log_dir: Path | None = None
@@ -163,6 +168,8 @@ class LaunchOutcome:
 
 def check_settings(scenario: Any, settings: LaunchSettings) -> None:
     """InputError for settings the scenario cannot run with (named by their flags)."""
+    if settings.router and settings.multicast:
+        raise InputError("--router, --multicast: choose one (explicit endpoints through one router, or scouting)")
     if settings.drop is not None and not 0.0 <= settings.drop < 1.0:
         raise InputError(f"--drop: must be in [0, 1), got {settings.drop}")
     if not 0.0 < settings.time_scale <= 100.0:
@@ -203,14 +210,16 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
     # One TCP link per pair for Zenoh (a killed agent's socket closes at once) and, on the
     # same port number, a UDP socket per agent for datagram states: a lost state stays lost
     # instead of holding back the next ones (docs/design.md, Wire format). The last port is the
-    # monitor's (Zenoh only: it reads the states published there).
+    # monitor's (Zenoh only: it reads the states published there), or with --router the
+    # router's (every agent and the monitor its client).
     ports = free_dual_ports(len(ids) + 1)
     endpoints = [swarm_endpoints("127.0.0.1", port)[0] for port in ports]
+    router_endpoint = endpoints[len(ids)] if settings.router else None
     common = ["--swarm", swarm, "--t0", str(t0)]
     fleet = None if settings.insecure else make_run_fleet(workdir / "keys", ids)
     # How to stop the run's robots from another shell: through their Zenoh endpoints and, so a
     # stop gets through loss, straight to their datagram addresses.
-    stop_command = (f"tether estop --swarm {swarm} --connect {endpoints[0]} --datagram-peers "
+    stop_command = (f"tether estop --swarm {swarm} --connect {router_endpoint or endpoints[0]} --datagram-peers "
                     + " ".join(f"127.0.0.1:{port}" for port in ports[:len(ids)]))
     if fleet is not None and settings.show_progress:
         console.print(f"tether launch: keys for this run in {fleet.directory}; stop: {stop_command}; release: "
@@ -231,8 +240,11 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
     def network(index: int) -> list[str]:
         if settings.multicast:
             return []
-        others = [endpoint for i, endpoint in enumerate(endpoints) if i != index]
-        zenoh = ["--listen", endpoints[index], "--connect", *others]
+        if router_endpoint is not None:
+            zenoh = ["--mode", "client", "--connect", router_endpoint]
+        else:
+            others = [endpoint for i, endpoint in enumerate(endpoints) if i != index]
+            zenoh = ["--listen", endpoints[index], "--connect", *others]
         if index == len(ids):  # the monitor
             return zenoh
         peers = [f"127.0.0.1:{port}" for i, port in enumerate(ports[:len(ids)]) if i != index]
@@ -247,9 +259,13 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, on_sigterm)
+    monitor = None
     started = time.time()
     monitor_log = log_dir / "monitor.log"
     try:
+        if router_endpoint is not None:  # first: the others connect to it
+            group.start("router", [*tether_command(), "router", "--listen", router_endpoint, "--no-multicast-scouting"],
+                        log_dir / "router.log")
         monitor_argv = [*tether_command(), "monitor", *common, "--scenario", str(scenario_path),
                         "--json", str(result_path), "--until-converged", "--duration", str(scenario.sim.duration),
                         "--quiet", *network(len(ids)), *trust(None)]
@@ -285,7 +301,7 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
                     failure = f"timed out after {timeout_s:.0f} s"
                     console.print(f"[red]tether launch: {failure}[/]")
                     break
-                crashed = [c.name for c in group.children[1:] if c.process.poll() is not None]
+                crashed = [c.name for c in group.children if c is not monitor and c.process.poll() is not None]
                 if crashed:
                     failure = f"{', '.join(crashed)} exited early; logs in {log_dir}"
                     console.print(f"[red]tether launch: {failure}[/]")
@@ -308,9 +324,9 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
         interrupted = True
         console.print("tether launch: interrupted, stopping every process")
     finally:
-        # The monitor first (it writes the result on SIGTERM), then the agents.
-        if group.children:
-            group.stop(group.children[0], grace_s=10.0)
+        # The monitor first (it writes the result on SIGTERM), then the agents (and the router).
+        if monitor is not None:
+            group.stop(monitor, grace_s=10.0)
         group.stop_all()
         signal.signal(signal.SIGTERM, previous)
     if interrupted:
@@ -321,7 +337,7 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
                         + " | ".join(tail))
     result = json.loads(result_path.read_text())
     result["wall_time_s"] = round(time.time() - started, 3)
-    monitor_status = group.children[0].process.returncode if group.children else None
+    monitor_status = monitor.process.returncode if monitor is not None else None
     if failure is None and monitor_status == 3:
         failure = f"the monitor reports a failed run (logs in {log_dir})"
     return LaunchOutcome(result, False, agents, log_dir, mcap_path, failure)

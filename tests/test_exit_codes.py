@@ -80,6 +80,7 @@ def test_sim_exits_1_when_the_swarm_does_not_meet_and_still_writes_the_result(tm
 
 @pytest.mark.parametrize("args", [("sim", "scenarios/absent.toml"), ("sim", "no-such-scenario"),
                                   ("launch", "paper3", "--drop", "2"), ("launch", "paper3", "--cpu-latency-us", "-1"),
+                                  ("launch", "paper3", "--router", "--multicast"),
                                   ("monitor", "--swarm", "s", "--foxglove", "70000")])
 def test_bad_input_exits_2_with_one_line(args):
     completed = tether(*args)

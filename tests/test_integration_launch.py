@@ -89,6 +89,32 @@ def test_launch_with_30_percent_drops_converges_without_breaking_a_link(tmp_path
     assert len(held) == result["robots"] and all(held.values()), held
 
 
+def test_launch_through_one_router_converges_as_the_mesh_does(tmp_path):
+    # --router: one `tether router`, every agent and the monitor its Zenoh client; the datagram
+    # states still go agent to agent.
+    result, wall_s = launch(tmp_path, "paper9-fast.toml", "--router")
+    assert result["converged"] is True, result
+    assert result["links_broken"] == 0 and result["connected_throughout"] is True
+    assert result["command_reversals"] == 0
+    assert wall_s < 120.0
+    logs = tmp_path / "logs"
+    listening = [e for e in read_events(logs / "router.log") if e.get("event") == "listening"]
+    assert len(listening) == 1 and len(listening[0]["endpoints"]) == 1, listening
+    router_endpoint = listening[0]["endpoints"][0]
+    stops = agent_stops(logs)
+    robots = [name for name in stops if name not in ("monitor", "router")]
+    assert len(robots) == result["robots"] == 9
+    assert all(stops[r]["links_broken"] == 0 and stops[r]["rejected"] == {} for r in robots)
+    # every agent was a client of that router, listening on no Zenoh endpoint of its own, and
+    # still heard the other eight (through it)
+    for robot in robots:
+        events = read_events(logs / f"{robot}.log")
+        joined = [e for e in events if e.get("event") == "zenoh_open"]
+        assert [(e["mode"], e["connect"], e["listen"]) for e in joined] == [("client", [router_endpoint], [])], joined
+        seen = {e["peer"] for e in events if e.get("event") == "peer_seen"}
+        assert seen == set(robots) - {robot}, (robot, seen)
+
+
 # ------------------------------------------------------------------ kill and restart
 
 
