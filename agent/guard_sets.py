@@ -24,6 +24,9 @@ from agent.views import dot_rows, norm_rows, put_rows, scale_rows, squared_norm_
 EPS = 1e-9
 # Rounds of projection onto the most violated constraint (liveness candidate).
 PROJECTION_ROUNDS = 6
+# The least positive double (a subnormal): ``project``'s per-robot maximum starts there, so a
+# violation >= it is one > 0.
+_LEAST_POSITIVE = float(np.nextafter(0.0, 1.0))
 _EMPTY_INDEX = np.zeros(0, dtype=np.intp)
 
 
@@ -314,30 +317,41 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     y = points.copy()
     # Each round as the plain version (``_project_plain`` in tests/test_guard.py) in fewer
     # calls: the offsets of the disks and the half-planes' normals in one array (the unit
-    # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane).
+    # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane), the
+    # squares and products written into arrays kept over the rounds, and the most violated
+    # constraint found as the one >= a per-robot maximum that starts at the least positive
+    # double (``_LEAST_POSITIVE``: >= it is > 0; the plain version's start at 0 and test > 0).
     offset = np.empty((owner.shape[0], 2))
     offset[k:] = sets.plane_normal
+    squares = np.empty((k, 2))
+    products = np.empty((owner.shape[0] - k, 2))
     length = np.empty(owner.shape[0])
     length.fill(1.0)
     violation = np.empty(owner.shape[0])
-    dx, dy, plane_x, plane_y = offset[:k, 0], offset[:k, 1], sets.plane_normal[:, 0], sets.plane_normal[:, 1]
+    disk_offset, disk_squares, disk_length = offset[:k], squares, length[:k]
+    plane_violation = violation[k:]
+    least_positive = np.empty(n)
+    least_positive.fill(_LEAST_POSITIVE)
+    none_picked = np.empty(n, dtype=np.intp)
+    none_picked.fill(-1)
     for _ in range(rounds):
         at = y.take(owner, axis=0)  # each constraint's robot's point: disks first, then half-planes
-        np.subtract(at[:k], sets.disk_center, out=offset[:k])
-        np.sqrt(dx * dx + dy * dy, out=length[:k])
-        np.subtract(length[:k], disk_limit, out=violation[:k])
-        along = plane_x * at[k:, 0]
-        along += plane_y * at[k:, 1]
-        along += 0.0  # as dot_rows
-        np.subtract(along, plane_limit, out=violation[k:])
-        worst = np.zeros(n)
+        np.subtract(at[:k], sets.disk_center, out=disk_offset)
+        np.multiply(disk_offset, disk_offset, out=disk_squares)
+        np.add(disk_squares[:, 0], disk_squares[:, 1], out=disk_length)
+        np.sqrt(disk_length, out=disk_length)
+        np.subtract(disk_length, disk_limit, out=violation[:k])
+        # normal . point - limit (dot_rows less its + 0.0: a -0 violation is not > 0 either way)
+        np.multiply(sets.plane_normal, at[k:], out=products)
+        np.add(products[:, 0], products[:, 1], out=plane_violation)
+        plane_violation -= plane_limit
+        worst = least_positive.copy()
         np.maximum.at(worst, owner, violation)
-        candidates = ((violation > 0) & (violation == worst.take(owner))).nonzero()[0]
+        candidates = (violation >= worst.take(owner)).nonzero()[0]
         if candidates.size == 0:
             break
-        pick = np.empty(n, dtype=np.intp)  # np.full(n, -1) without its Python-level wrapper
-        pick.fill(-1)
-        pick[owner.take(candidates)] = candidates  # one most violated constraint per robot
+        pick = none_picked.copy()  # np.full(n, -1) without its Python-level wrapper
+        pick[owner.take(candidates)] = candidates  # one most violated constraint per robot: the last listed
         chosen = pick[pick >= 0]
         moved = owner.take(chosen)
         # disk: radially (``unit`` of its offset: (1, 0) at length 0), half-plane: along its normal
@@ -346,7 +360,7 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         at_centre = (chosen_length == 0).nonzero()[0]
         if at_centre.size:
             toward[at_centre] = (1.0, 0.0)
-        y[moved] = y.take(moved, axis=0) + (-violation.take(chosen))[:, None] * toward
+        put_rows(y, moved, y.take(moved, axis=0) + (-violation.take(chosen))[:, None] * toward)
     return y
 
 

@@ -686,6 +686,38 @@ def test_projection_is_the_plain_projection_bit_for_bit(seed, robots, rounds, on
     assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 12), st.integers(1, 8))
+def test_projection_breaks_ties_and_zero_violations_as_the_plain_projection(seed, robots, rounds):
+    """agent.guard_sets.project (its most violated constraint: the last one >= a maximum that
+    starts at the least positive double): ties between different constraints go to the last
+    listed, as in the plain version; violations of exactly 0 or -0 (a half-plane through the
+    point, normal . point = -0), subnormal, infinite or NaN ones move the same points."""
+    rng = np.random.default_rng(seed)
+    # each robot at a distance 3 (exact) of two or more disk centres on the axes, some with equal
+    # radii (equal violations, different directions), and half-planes through the origin
+    points = np.zeros((robots, 2))
+    disks = int(rng.integers(2, 4)) * robots
+    disk_owner = np.arange(disks) % robots
+    axes = np.array([(3.0, 0.0), (0.0, 3.0), (-3.0, 0.0), (0.0, -3.0)])
+    disk_center = axes[rng.integers(0, 4, size=disks)]
+    disk_radius = rng.choice([1.0, 1.0, 2.0, 3.0 - 2 * guard.EPS, 3.0 - 2 * guard.EPS + 5e-324, np.inf, np.nan],
+                             size=disks)
+    planes = int(rng.integers(0, 2 * robots + 1))
+    plane_owner = rng.integers(0, robots, size=planes)
+    plane_normal = axes[rng.integers(0, 4, size=planes)] / 3.0
+    plane_offset = rng.choice([0.0, -0.0, -1.0, 2 * guard.EPS, -np.inf], size=planes)
+    points[plane_owner[: planes // 2]] = (-0.0, -0.0)
+    sets = guard.Constraints(
+        disk_owner=disk_owner, disk_center=disk_center, disk_radius=disk_radius, disk_reach=np.zeros(disks),
+        plane_owner=plane_owner, plane_normal=plane_normal, plane_offset=plane_offset,
+        plane_reach=np.zeros(planes), hold=np.zeros(robots, dtype=bool))
+    with np.errstate(invalid="ignore"):
+        got = guard.project(points, sets, None, rounds)
+        expected = _project_plain(points, sets, None, rounds)
+    assert got.shape == expected.shape and got.tobytes() == expected.tobytes()
+
+
 # agent.guard_sets.segment_fraction as it was before the guard pass (issue 14): the reference
 # for the one-errstate version that skips the knee copies when no active constraint has one.
 from agent import guard_sets  # noqa: E402
