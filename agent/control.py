@@ -24,6 +24,7 @@ O(m) for m neighbours + obstacles, with no leave-one-out products.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -205,6 +206,20 @@ def braking_travel(speed: np.ndarray, max_accel: float, tick_s: float) -> np.nda
         return np.zeros_like(speed)
     excess = np.maximum(speed - 0.5 * max_accel * tick_s, 0.0)
     return excess * excess / (2.0 * max_accel)
+
+
+def braking_travel_of(speed: float, max_accel: float, tick_s: float) -> float:
+    """``braking_travel`` of one speed [m/s] as a float [m]: ``float(braking_travel(np.array(
+    [speed]), max_accel, tick_s)[0])``, kept for positive arguments (the guard and the fast law
+    ask for beta(V) of the same V, a and h several times a tick; each asking built an array)."""
+    if speed > 0 and max_accel > 0 and tick_s > 0:  # no zero, of either sign, and no NaN in a key
+        return _kept_braking_travel(speed, max_accel, tick_s)
+    return float(braking_travel(np.array([speed]), max_accel, tick_s)[0])
+
+
+@functools.lru_cache(maxsize=64)
+def _kept_braking_travel(speed: float, max_accel: float, tick_s: float) -> float:
+    return float(braking_travel(np.array([speed]), max_accel, tick_s)[0])
 
 
 def brake(velocity: np.ndarray, max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> np.ndarray:

@@ -128,7 +128,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from agent.control import accelerate_toward, brake, braking_travel
+from agent.control import accelerate_toward, brake, braking_travel, braking_travel_of
 from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of the guard's API
     EPS,
     Constraints,
@@ -293,7 +293,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     if not confirmed.all():
         # whatever j does this tick (it may not enforce the link yet): it ends within drift +
         # V h of other, with a reach of at most beta(V); so Psi' <= r - margin
-        worst_reach = float(braking_travel(np.array([max_speed]), max_accel, tick_s)[0])
+        worst_reach = braking_travel_of(max_speed, max_accel, tick_s)
         lone_radius = comm_range - margin - drift - max_speed * tick_s - worst_reach
         lone = ~confirmed & (lone_radius > 0) & (distance + reach_own <= lone_radius)
         lones = lone.nonzero()[0]
@@ -560,7 +560,7 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     fastest = own_speed + a * h
     # per robot: how far its next point can get from q_i plus its largest reach, less beta_i / 2
     spread = h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h)
-    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
+    worst_reach = braking_travel_of(v, a, h)
     limit = 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M
     # A fresh link: d / 2 + spread <= limit, compared as d^2 <= (2 (limit - spread))^2 per robot
     # (SLACK_RESERVE_M less, so that rounding can only call a link binding, never slack).

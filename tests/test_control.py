@@ -3,6 +3,8 @@ against finite differences of (10), bounds, the literal product form, and numeri
 for many neighbours; the ``fast`` law (agent/laws/fast.py) where the paper's speed underflows."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -200,3 +202,19 @@ def test_potential_terms_and_weights_are_the_plain_expressions_bit_for_bit(seed,
         delta = (terms.gamma / k)[views.obstacle_owner] / terms.alpha
         expected_pull = expected_pull - segment_sum(views.obstacle_owner, delta[:, None] * terms.obstacle_offset, robots)
     assert pull.tobytes() == expected_pull.tobytes()
+
+
+@given(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1.0, 0.1])),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 2.0, math.inf])),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 0.1])))
+def test_braking_travel_of_one_speed_is_the_array_expression(speed, max_accel, tick_s):
+    """agent.control.braking_travel_of (kept per positive arguments): bit for bit what the
+    guard and the fast law computed each tick, float(braking_travel(np.array([V]), a, h)[0]),
+    asked twice (the second answer kept), signed zeros, infinities and NaN included."""
+    from agent.control import braking_travel, braking_travel_of
+
+    with np.errstate(all="ignore"):
+        expected = float(braking_travel(np.array([speed]), max_accel, tick_s)[0])
+        for _ in range(2):
+            got = braking_travel_of(speed, max_accel, tick_s)
+            assert np.array([got]).tobytes() == np.array([expected]).tobytes()

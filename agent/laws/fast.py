@@ -56,7 +56,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from agent.control import braking_travel, link_weights, log_scaled_gradient_and_weights, stopping_speed
+from agent.control import braking_travel_of, link_weights, log_scaled_gradient_and_weights, stopping_speed
 from agent.laws import Law, LawInputs
 from agent.laws.detour import detour, leave_obstacles, weighted_centroid
 from agent.views import LocalViews, divide_rows, dot_rows, norm_rows, replaced, scale_rows, segment_sum, where_rows
@@ -167,7 +167,7 @@ def _body_velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     gradient = slope_field(views.position, pull)
     norm = np.linalg.norm(gradient, axis=1)
     direction = np.where((norm[:, None] > 0) & (weight[:, None] > 0), -gradient / np.maximum(norm, 1e-300)[:, None], 0.0)
-    reach = float(braking_travel(np.array([inputs.max_speed]), inputs.max_accel, inputs.tick_s)[0])
+    reach = braking_travel_of(inputs.max_speed, inputs.max_accel, inputs.tick_s)
     lookahead = inputs.max_speed * inputs.tick_s + reach
     ahead = views.position + lookahead * direction
     slope = np.einsum("ij,ij->i", gradient, direction)
@@ -206,7 +206,7 @@ def velocity(views: LocalViews, inputs: LawInputs) -> np.ndarray:
     log_scale, bracket, weights = log_scaled_gradient_and_weights(links, inputs.comm_range, inputs.k, of_log=True)
     norm = norm_rows(bracket)
     descent = where_rows(norm > 0, divide_rows(-bracket, np.maximum(norm, 1e-300)), 0.0)
-    reach = float(braking_travel(np.array([inputs.max_speed]), inputs.max_accel, inputs.tick_s)[0])
+    reach = braking_travel_of(inputs.max_speed, inputs.max_accel, inputs.tick_s)
     lookahead = inputs.max_speed * inputs.tick_s + reach
     minimiser = model_minimiser(links, descent, log_scale, bracket, inputs.comm_range, inputs.k, lookahead)
     direction = descent
