@@ -194,11 +194,20 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
     lo = np.zeros(n)
     hi = np.empty(n)
     hi.fill(1.0)
-    speed_start, speed_end = _norm(start), _norm(end)
-    beta_start = braking_travel(speed_start, max_accel, tick_s)
-    beta_end = braking_travel(speed_end, max_accel, tick_s)
-    x_start = position + tick_s * start
-    x_end = position + tick_s * end
+    # Both ends of every segment in one array each (the same values, elementwise, in half the
+    # calls): commands (2, N, 2) [m/s], their speeds and reaches (2, N) [m/s, m], the next
+    # points (2, N, 2) [m]; row 0 the start, row 1 the end.
+    ends = np.empty((2, n, 2))
+    ends[0] = start
+    ends[1] = end
+    squares = ends * ends
+    speed = squares[:, :, 0] + squares[:, :, 1]
+    np.sqrt(speed, out=speed)  # norm_rows of each end
+    beta = braking_travel(speed, max_accel, tick_s)
+    points = tick_s * ends
+    points += position  # position + tick_s * end
+    speed_start, speed_end, beta_start, beta_end = speed[0], speed[1], beta[0], beta[1]
+    x_start, x_end = points[0], points[1]
     free = 0.5 * max_accel * tick_s if math.isfinite(max_accel) else math.inf  # beta = 0 up to this speed
     knee = np.where((speed_start < free) & (speed_end > free),
                     (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
@@ -214,11 +223,16 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
         reach_all = sets.disk_reach_or_zero()
         radius_all = sets.disk_radius - EPS
         o_all = sets.disk_owner
-        end_value = _norm(take_rows(x_end, o_all) - sets.disk_center) + reach_all * take_rows(beta_end, o_all) \
-            - radius_all
-        start_value = _norm(take_rows(x_start, o_all) - sets.disk_center) \
-            + reach_all * take_rows(beta_start, o_all) - radius_all
-        active = ((end_value > 0) | (start_value > 0)).nonzero()[0]
+        # |x - centre| + reach beta - radius at both ends (2, K) (norm_rows of the offsets)
+        offset_at_ends = points.take(o_all, axis=1)
+        offset_at_ends -= sets.disk_center
+        np.multiply(offset_at_ends, offset_at_ends, out=offset_at_ends)
+        value = offset_at_ends[:, :, 0] + offset_at_ends[:, :, 1]
+        np.sqrt(value, out=value)
+        value += reach_all * beta.take(o_all, axis=1)
+        value -= radius_all
+        violated = value > 0
+        active = np.logical_or(violated[0], violated[1]).nonzero()[0]
         if active.size:
             o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
             start_o = take_rows(x_start, o)
@@ -244,10 +258,15 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
         reach_all = sets.plane_reach_or_zero()
         o_all = sets.plane_owner
         limit_all = sets.plane_offset - EPS
-        n0_all = dot_rows(sets.plane_normal, take_rows(x_start, o_all)) - limit_all
-        n1_all = dot_rows(sets.plane_normal, take_rows(x_end, o_all)) - limit_all
-        active = ((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
-                  | (n1_all + reach_all * take_rows(beta_end, o_all) > 0)).nonzero()[0]
+        # normal . x - limit at both ends (2, P) (dot_rows, its + 0.0 included)
+        products = points.take(o_all, axis=1)
+        np.multiply(sets.plane_normal, products, out=products)
+        along = products[:, :, 0] + products[:, :, 1]
+        along += 0.0
+        along -= limit_all
+        n0_all, n1_all = along[0], along[1]
+        violated = along + reach_all * beta.take(o_all, axis=1) > 0
+        active = np.logical_or(violated[0], violated[1]).nonzero()[0]
         if active.size:
             o, reach = take_rows(o_all, active), take_rows(reach_all, active)
             n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
