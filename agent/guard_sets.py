@@ -137,15 +137,23 @@ def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.nd
     root = np.sqrt(np.maximum(disc, 0.0))
     t = -(qb + np.where(qb >= 0, root, -root))
     linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
-    first = np.where(linear, -qc / (2.0 * qb), t / qa)
-    second = np.where(linear, first, qc / t)
+    # both roots in one (2, M) array, tested together: row 0 the first,
+    # np.where(linear, -qc / (2 qb), t / qa), row 1 the second, np.where(linear, first, qc / t)
+    roots = np.empty((2, qa.shape[0]))
+    first, second = roots
+    np.divide(t, qa, out=first)
+    np.copyto(first, -qc / (2.0 * qb), where=linear)
+    np.divide(qc, t, out=second)
+    np.copyto(second, first, where=linear)
     real = (disc >= 0) | linear
     floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
     # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1] (so finite)
-    valid_first = real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
-    valid_second = real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
-    low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
-    high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
+    valid = a - b * roots >= floor
+    valid &= roots >= 0.0
+    valid &= roots <= 1.0
+    valid &= real
+    low_root = np.minimum(*np.where(valid, roots, np.inf))  # np.minimum(first or inf, second or inf)
+    high_root = np.maximum(*np.where(valid, roots, -np.inf))
     start_in, end_in = f0 <= 0, f1 <= 0
     lo = np.where(start_in, 0.0, np.minimum(low_root, np.where(end_in, 1.0, np.inf)))
     hi = np.where(end_in, 1.0, np.maximum(high_root, np.where(start_in, 0.0, -np.inf)))
