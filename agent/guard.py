@@ -484,26 +484,42 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     feasible[1:], moved[1:] = plain_feasible, plain_moved
     feasible[1:, turning] = found[n:].reshape(turns, turning.size)
     moved[1:, turning] = reached[n:].reshape(turns, turning.size, 2)
+    return _pick_best(feasible, moved, direction, length, start, blocked, best, best_progress)
+
+
+def _pick_best(feasible: np.ndarray, moved: np.ndarray, direction: np.ndarray, length: np.ndarray,
+               start: np.ndarray, blocked: np.ndarray, best: np.ndarray, best_progress: np.ndarray) -> np.ndarray:
+    """``_best_candidate``'s choice among the searched candidates of n robots: ``feasible``
+    (C, n) and ``moved`` (C, n, 2) [m/s] of each copy (the projection, the forward turns in
+    TURNS order, the two sideways ones last), the desired commands' ``length`` (n,) [m/s] and
+    unit ``direction`` (n, 2), the brakes ``start`` (n, 2) [m/s], the ``blocked`` robots (n,),
+    and the plain search's ``best`` (n, 2) [m/s] and its progress ``best_progress`` (n,) [m/s].
+    The picked copy of each robot is read by one flat index (pick n + robot) instead of three
+    (pick, arange) fancy indexings; the same values."""
+    n = best.shape[0]
+    copies = moved.shape[0]
     along = moved[:, :, 0] * direction[:, 0]
     along += moved[:, :, 1] * direction[:, 1]
     along += 0.0  # as np.einsum("kij,ij->ki", moved, direction)
     progress = np.where(feasible, along, -np.inf)
     forward = progress[:-2]
-    top = np.maximum(np.max(forward, axis=0), best_progress)
+    top = np.maximum(forward.max(axis=0), best_progress)
     # Among (nearly) equal progress the most clockwise turn wins: a robot whose progress one
     # constraint limits slides round what blocks it, to the right.
     tied = forward >= top - 1e-9 * np.abs(top) - 1e-15
-    pick = np.argmax(np.where(tied, PREFERENCE[:, None], -1), axis=0)
-    picked = forward[pick, np.arange(n)]
-    better = (picked > best_progress) | (tied[pick, np.arange(n)] & (pick > 0) & blocked & (picked > 0))
-    best = np.where(better[:, None], moved[pick, np.arange(n)], best)
+    pick = np.where(tied, PREFERENCE[:, None], -1).argmax(axis=0)
+    flat = pick * n
+    flat += np.arange(n)  # the picked copy of each robot in the (copies, n) layout
+    picked = forward.reshape(-1).take(flat)
+    better = (picked > best_progress) | (tied.reshape(-1).take(flat) & (pick > 0) & blocked & (picked > 0))
+    best = where_rows(better, moved.reshape(-1, 2).take(flat, axis=0), best)
     best_progress = np.where(better, picked, best_progress)
     # A sideways step makes no progress by itself: take it (right first) only when nothing
     # else moves a blocked robot forward.
     stuck = blocked & (best_progress <= 1e-3 * length)
     for side in (copies - 2, copies - 1) if stuck.any() else ():
         moves = stuck & feasible[side] & (_norm(moved[side] - start) > 1e-2 * length)
-        best = np.where(moves[:, None], moved[side], best)
+        best = where_rows(moves, moved[side], best)
         stuck &= ~moves
     return best
 

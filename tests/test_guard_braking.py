@@ -594,3 +594,56 @@ def test_liveness_sets_from_the_binding_sets_are_the_robots_own_constraints(seed
     for name in expected.__dataclass_fields__:
         value, want = getattr(got, name), getattr(expected, name)
         assert value.dtype == want.dtype and value.shape == want.shape and value.tobytes() == want.tobytes(), name
+
+
+def _pick_best_as_was(feasible, moved, direction, length, start, blocked, best, best_progress):  # noqa: ANN001, ANN202
+    """guard._best_candidate's choice as it was inline before the fourth speed pass (issue 14)."""
+    n = best.shape[0]
+    copies = moved.shape[0]
+    along = moved[:, :, 0] * direction[:, 0]
+    along += moved[:, :, 1] * direction[:, 1]
+    along += 0.0
+    progress = np.where(feasible, along, -np.inf)
+    forward = progress[:-2]
+    top = np.maximum(np.max(forward, axis=0), best_progress)
+    tied = forward >= top - 1e-9 * np.abs(top) - 1e-15
+    pick = np.argmax(np.where(tied, guard.PREFERENCE[:, None], -1), axis=0)
+    picked = forward[pick, np.arange(n)]
+    better = (picked > best_progress) | (tied[pick, np.arange(n)] & (pick > 0) & blocked & (picked > 0))
+    best = np.where(better[:, None], moved[pick, np.arange(n)], best)
+    best_progress = np.where(better, picked, best_progress)
+    stuck = blocked & (best_progress <= 1e-3 * length)
+    for side in (copies - 2, copies - 1) if stuck.any() else ():
+        moves = stuck & feasible[side] & (guard._norm(moved[side] - start) > 1e-2 * length)
+        best = np.where(moves[:, None], moved[side], best)
+        stuck &= ~moves
+    return best
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 25))
+def test_choice_among_the_liveness_candidates_is_the_version_before_bit_for_bit(seed, robots):
+    """guard._pick_best (the picked copy read by one flat index, where_rows for the rows) chooses
+    the very commands of the inline choice before: ties within 1e-9 (the clockwise preference),
+    infeasible copies, blocked robots that only a sideways step moves, -0 and zero progress."""
+    rng = np.random.default_rng(seed)
+    copies = 1 + len(guard.TURNS)
+    direction = rng.normal(size=(robots, 2))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1), 1e-300)[:, None]
+    length = rng.choice([0.0, 0.5, 1.0], size=robots)
+    moved = rng.normal(size=(copies, robots, 2)) * rng.choice([0.0, 1e-4, 1.0], size=(copies, robots, 1))
+    tied_rows = rng.random(robots) < 0.4  # several copies with the very same command: exact ties
+    moved[:, tied_rows] = moved[0, tied_rows]
+    near = rng.random((copies, robots)) < 0.2  # and ties within the tolerance
+    moved[near] *= 1.0 + 1e-12
+    moved[rng.random((copies, robots, 2)) < 0.05] = -0.0
+    feasible = rng.random((copies, robots)) < 0.7
+    start = rng.normal(size=(robots, 2)) * 0.1
+    blocked = rng.random(robots) < 0.5
+    best = rng.normal(size=(robots, 2))
+    as_projected = rng.random(robots) < 0.3  # the plain step within the tolerance of the projection
+    best[as_projected] = moved[0, as_projected] * (1.0 + rng.choice([-1e-13, 1e-13], size=(int(as_projected.sum()), 1)))
+    best_progress = np.where(rng.random(robots) < 0.2, 0.0, np.einsum("ij,ij->i", best, direction))
+    got = guard._pick_best(feasible, moved, direction, length, start, blocked, best, best_progress)
+    expected = _pick_best_as_was(feasible, moved, direction, length, start, blocked, best, best_progress)
+    assert got.shape == expected.shape and got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
