@@ -271,7 +271,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     owner = views.link_owner
     own = take_rows(views.position, owner)
     age = views.ages().astype(float)
-    own_speed = take_rows(_norm(views.own_velocity()), owner)
+    own_speed = take_rows(views.own_speed(), owner)
     other, drift, offset, distance, reach_own, center, radius = _shared_disks(
         own, views.link_position, views.link_velocity, age, own_speed, comm_range, margin, max_speed, tick_s,
         max_accel)
@@ -327,7 +327,7 @@ def obstacle_planes(views: LocalViews, robot_radius: float, margin: float, max_a
     owner = views.obstacle_owner
     away = take_rows(views.position, owner) - views.obstacle_center
     distance, outward = unit(away)
-    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
+    reach_own = braking_travel(take_rows(views.own_speed(), owner), max_accel, tick_s)
     clearance = np.minimum(views.obstacle_radius + robot_radius + margin, distance - reach_own)
     # outward . (x - c) - beta' >= clearance  <=>  (-outward) . x + beta' <= -(outward . c + clearance)
     normal = -outward
@@ -354,7 +354,7 @@ def body_planes(
     other, drift = stale_estimate(views.body_position, views.body_velocity, age, max_speed, max_accel, tick_s,
                                   speed=other_speed)
     distance, toward = unit(other - own)
-    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
+    reach_own = braking_travel(take_rows(views.own_speed(), owner), max_accel, tick_s)
     reach_other = braking_travel(_speed_bound(views.body_velocity, age, max_speed, max_accel, tick_s,
                                               speed=other_speed), max_accel, tick_s)
     sine = np.minimum(1.0, drift / np.where(distance > 0, distance, 1.0))
@@ -525,16 +525,18 @@ def _pick_best(feasible: np.ndarray, moved: np.ndarray, direction: np.ndarray, l
 
 
 def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.ndarray, sets: Constraints,
-                     motion: Motion, liveness_sets: Callable[[np.ndarray], Constraints] | None = None) -> np.ndarray:
+                     motion: Motion, liveness_sets: Callable[[np.ndarray], Constraints] | None = None,
+                     speed: np.ndarray | None = None) -> np.ndarray:
     """The command each robot takes, (N, 2) [m/s], for the law's ``desired`` (capped)
     command and the commands ``velocity`` of the steps in progress: the target (desired,
     within the acceleration disk) searched from the brake, or, for robots it stops short, the
     best of the liveness candidates; the brake for robots that must hold or whose choice
     fails the exact check (module docstring). ``liveness_sets(robots)``: the constraints of
     those robots for their candidates (default: theirs of ``sets``), when ``sets`` leaves out
-    constraints that bind no command within the acceleration disk."""
+    constraints that bind no command within the acceleration disk. ``speed``: |velocity| (N,)
+    [m/s] when the caller has it already (``LocalViews.own_speed``)."""
     h, a = motion.tick_s, motion.max_accel
-    speed = _norm(velocity)
+    speed = _norm(velocity) if speed is None else speed
     start = brake(velocity, a, h, speed)
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h), speed)
     feasible, s = segment_fraction(position, start, target, sets, h, a)
@@ -572,7 +574,7 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     v, h, m, a = settings.max_speed, settings.tick_s, settings.margin, settings.max_accel
     if not (math.isfinite(a) and math.isfinite(v)) or owner.size == 0:
         return np.zeros(owner.shape[0], dtype=bool)
-    own_speed = _norm(views.own_velocity())
+    own_speed = views.own_speed()
     fastest = own_speed + a * h
     # per robot: how far its next point can get from q_i plus its largest reach, less beta_i / 2
     spread = h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h)
@@ -675,7 +677,7 @@ def _with_slack_links(views: LocalViews, sets: Constraints, slack: np.ndarray, r
     _, _, _, distance, reach_own, slack_center, slack_radius = _shared_disks(
         own, take_rows(views.link_position, rows),
         None if views.link_velocity is None else take_rows(views.link_velocity, rows),
-        take_rows(views.ages(), rows).astype(float), _norm(take_rows(views.own_velocity(), owner)),
+        take_rows(views.ages(), rows).astype(float), take_rows(views.own_speed(), owner),
         settings.comm_range, settings.margin, settings.max_speed, settings.tick_s, settings.max_accel)
     outside = (slack_radius <= 0) | (0.5 * distance + reach_own > slack_radius)
     if outside.any() or not take_rows(views.confirmed(), rows).all():  # pragma: no cover - not seen
@@ -717,7 +719,7 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     motion = Motion(settings.tick_s, settings.max_speed, settings.max_accel)
     if views.link_owner.shape[0] < SLACK_SPLIT_LINKS:
         sets = constraints(views, settings)
-        return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
+        return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, speed=views.own_speed())
     slack = slack_links(views, settings)
     binding = (~slack).nonzero()[0]
     sets = constraints(views.with_link_rows(binding, with_groups=False), settings)  # no sums over links
@@ -725,4 +727,5 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     def all_constraints(robots: np.ndarray) -> Constraints:
         return _with_slack_links(views, sets, slack, robots, settings)
 
-    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints)
+    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints,
+                            speed=views.own_speed())

@@ -82,6 +82,19 @@ class LocalViews:
             return np.zeros((self.robot_count, 2))
         return self.velocity
 
+    def own_speed(self) -> np.ndarray:
+        """(N,) the deciding robots' speeds |own_velocity()| [m/s] (``norm_rows``), computed once
+        per views and kept with the velocity array they were computed for (so views made from
+        these by ``replaced`` with another velocity compute theirs); read only. The guard reads
+        them in five places a tick."""
+        cached = self.__dict__.get("_own_speed")
+        if cached is None or cached[0] is not self.velocity or cached[1] != self.robot_count:
+            speed = norm_rows(self.own_velocity())
+            speed.flags.writeable = False
+            cached = (self.velocity, self.robot_count, speed)
+            self.__dict__["_own_speed"] = cached
+        return cached[2]
+
     def confirmed(self) -> np.ndarray:
         """(E,) handshake flags (all True when not given)."""
         if self.link_confirmed is None:

@@ -272,3 +272,27 @@ def test_groups_of_kept_rows_are_the_groups_of_their_owners(seed, robots, share)
     assert np.array_equal(bare.link_owner, owner[kept]) and bare.link_groups(compute=False) is None
     again = bare.link_groups()  # computed when asked after all
     assert (again is None) == (fresh is None) and (fresh is None or np.array_equal(again.starts, fresh.starts))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 30), st.booleans())
+def test_own_speed_is_norm_rows_of_the_views_velocity_kept_with_it(seed, robots, given_velocity):
+    """LocalViews.own_speed: bit for bit norm_rows(own_velocity()) (zeros without a velocity),
+    read only, the same array when asked again, and recomputed for views made by ``replaced``
+    with another velocity or another number of robots (kept through a replace of the links)."""
+    from agent.views import LocalViews, norm_rows, replaced
+
+    rng = np.random.default_rng(seed)
+    velocity = rng.normal(size=(robots, 2)) * rng.choice([0.0, 1e-200, 1.0, 1e150], size=(robots, 1))
+    velocity[rng.random((robots, 2)) < 0.1] = -0.0
+    views = LocalViews(position=rng.normal(size=(robots, 2)), velocity=velocity if given_velocity else None)
+    speed = views.own_speed()
+    expected = norm_rows(views.own_velocity())
+    assert speed.dtype == expected.dtype and speed.tobytes() == expected.tobytes() and not speed.flags.writeable
+    assert views.own_speed() is speed
+    assert replaced(views, link_owner=np.zeros(0, dtype=np.intp)).own_speed() is speed
+    other = 2.0 * rng.normal(size=(robots, 2))
+    assert replaced(views, velocity=other).own_speed().tobytes() == norm_rows(other).tobytes()
+    half = velocity[: robots // 2] if given_velocity else None
+    fewer = replaced(views, position=views.position[: robots // 2], velocity=half)
+    assert fewer.own_speed().tobytes() == norm_rows(fewer.own_velocity()).tobytes()
