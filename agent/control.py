@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.views import (LocalViews, norm_rows, scale_rows, segment_sum, segment_sum_scaled, squared_norm_rows,
-                         take_rows)
+from agent.views import (LocalViews, gather_rows, norm_rows, scale_rows, segment_sum, segment_sum_scaled,
+                         squared_norm_rows, take_rows)
 
 # Constraint values are clamped to this before taking logs: a robot on or beyond a
 # constraint boundary (possible only without the guard, in sampled time) sees a huge but
@@ -65,7 +65,7 @@ class PotentialTerms:
 def potential_terms(views: LocalViews, comm_range: float, k: float) -> PotentialTerms:
     """gamma, beta, alpha, log G and log D of eqs. (5)-(11) for every robot of ``views``."""
     n = views.robot_count
-    link_offset = take_rows(views.position, views.link_owner)
+    link_offset = gather_rows(views.position, views.link_owner)
     if link_offset.dtype == np.float64:  # q_i - q_j in place (the same values; one (E, 2) array fewer)
         link_offset -= views.link_position
     else:
@@ -151,7 +151,7 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     terms = potential_terms(views, comm_range, k)
     gamma_over_k = terms.gamma / k
     n = views.robot_count
-    pi_over_g = take_rows(gamma_over_k, views.link_owner)  # 1 + gamma / (k beta), in one array
+    pi_over_g = gather_rows(gamma_over_k, views.link_owner)  # 1 + gamma / (k beta), in one array
     pi_over_g /= terms.beta
     pi_over_g += 1.0
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha

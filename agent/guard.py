@@ -143,7 +143,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, gather_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -586,18 +586,18 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     room_sq = np.where(room > 0, room * room, -1.0)
     # squared_norm_rows(link_position - position[owner]) in one (E, 2) array, in place (no
     # fresh (E, 2) temporaries: at thousands of links each costs its page faults)
-    squares = take_rows(views.position, owner)
+    squares = gather_rows(views.position, owner)
     np.subtract(views.link_position, squares, out=squares)
     np.multiply(squares, squares, out=squares)
     distance_sq = squares[:, 0] + squares[:, 1]
-    slack = distance_sq <= take_rows(room_sq, owner)
+    slack = distance_sq <= gather_rows(room_sq, owner)
     age = views.ages()
     stale = (age > 0).nonzero()[0]
     if stale.size:  # a stale state moves the bound on: as it was, for those links alone
-        travel = take_rows(age, stale) * h
-        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
+        travel = gather_rows(age, stale) * h
+        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(gather_rows(views.link_velocity, stale))
         # norm_rows(offset[stale]): the root of the same sum of squares
-        bound = 0.5 * np.sqrt(take_rows(distance_sq, stale)) + take_rows(spread, take_rows(owner, stale)) \
+        bound = 0.5 * np.sqrt(gather_rows(distance_sq, stale)) + gather_rows(spread, gather_rows(owner, stale)) \
             + (moved + 0.5 * v * travel)
         slack[stale] = bound <= limit
     slack &= views.confirmed()

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.views import norm_rows, replaced, take_rows
+from agent.views import gather_rows, norm_rows, replaced, take_rows
 
 # Below this many robots, pairs come from a dense distance matrix; above it, from a KD-tree.
 # Agents see few robots and so never load scipy (about 35 MB of resident memory).
@@ -75,8 +75,8 @@ def _pair_distance(positions: np.ndarray, pairs: np.ndarray, first: np.ndarray |
     """(P,) |q_i - q_j| [m] of each pair (i, j) of ``pairs`` (P, 2); ``first``/``second``: the
     columns i and j as contiguous (P,) arrays when the caller keeps them (a take along a
     strided index column copies the index first)."""
-    offset = take_rows(positions, pairs[:, 0] if first is None else first)
-    offset -= take_rows(positions, pairs[:, 1] if second is None else second)  # q_i - q_j, in place
+    offset = gather_rows(positions, pairs[:, 0] if first is None else first)
+    offset -= gather_rows(positions, pairs[:, 1] if second is None else second)  # q_i - q_j, in place
     return norm_rows(offset)
 
 
@@ -189,7 +189,7 @@ def update_links(
     table_distance = _pair_distance(positions, table.pairs, table.first, table.second)
     if table.links is pairs:
         rows = table.link_rows
-        kept_mask = take_rows(table_distance, rows) < comm_range  # the same distances as _pair_distance's
+        kept_mask = gather_rows(table_distance, rows) < comm_range  # the same distances as _pair_distance's
     else:
         kept_mask = _pair_distance(positions, pairs) < comm_range
         link_keys = _pair_keys(pairs, robot_count)
@@ -207,7 +207,7 @@ def update_links(
     # candidates as update_pairs's: d < r - omega, then (with reach) d + beta_i + beta_j < r - omega
     limit = comm_range - hysteresis
     near = (table_distance < limit).nonzero()[0]
-    new_rows = near[~take_rows(linked, near)]
+    new_rows = near[~gather_rows(linked, near)]
     if reach is not None and new_rows.size and np.any(reach > 0):
         new_pairs = take_rows(table.pairs, new_rows)
         gap = take_rows(table_distance, new_rows) + take_rows(reach, new_pairs[:, 0]) + take_rows(reach, new_pairs[:, 1])
@@ -221,7 +221,7 @@ def update_links(
         link_rows = linked.nonzero()[0]
     else:
         link_rows = kept_rows
-    links = take_rows(table.pairs, link_rows)
+    links = gather_rows(table.pairs, link_rows)
     return LinkUpdate(links, broken, take_rows(table.pairs, new_rows), replaced(table, links=links, link_rows=link_rows))
 
 

@@ -131,10 +131,10 @@ class LocalViews:
         out (None: fresh, confirmed, unknown), for a caller that reads only where the
         neighbours are (the fast law's potential; their copies cost ~25 us at 12 000 links)."""
         def pick(values: np.ndarray | None) -> np.ndarray | None:
-            return None if values is None or owners_and_positions_only else take_rows(values, rows)
+            return None if values is None or owners_and_positions_only else gather_rows(values, rows)
 
-        owner = take_rows(self.link_owner, rows)
-        views = replaced(self, link_owner=owner, link_position=take_rows(self.link_position, rows),
+        owner = gather_rows(self.link_owner, rows)
+        views = replaced(self, link_owner=owner, link_position=gather_rows(self.link_position, rows),
                          link_age_ticks=pick(self.link_age_ticks), link_confirmed=pick(self.link_confirmed),
                          link_velocity=pick(self.link_velocity))
         groups = self.link_groups(compute=False) if with_groups else None
@@ -257,6 +257,15 @@ def _plain_fields(cls: type) -> frozenset[str] | None:
 def take_rows(values: np.ndarray, index: np.ndarray) -> np.ndarray:
     """``values[index]`` for an integer ``index`` array: rows of an (N,) or (N, d) array."""
     return values.take(index, axis=0)
+
+
+def gather_rows(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``take_rows(values, index)`` for an integer ``index`` the code built itself, every entry
+    in -len..len-1 (owners, neighbours, the pair table's columns, kept rows): numpy's ``wrap``
+    mode, which for such an index gives the very rows of the default (``raise``) mode without
+    its per-entry check that may raise (on thousands of rows about 20 % less time). An entry
+    out of range would wrap round instead of raising: not for indices from outside."""
+    return values.take(index, axis=0, mode="wrap")
 
 
 def where_rows(mask: np.ndarray, chosen: np.ndarray | float, other: np.ndarray | float) -> np.ndarray:

@@ -28,7 +28,7 @@ from agent.brain import ControllerSettings, decide
 from agent.control import braking_travel
 from agent.hal import kinematics
 from agent.links import PairTable, initial_pairs, update_links
-from agent.views import GROUPED_SUM_EDGES, LocalViews, norm_rows, put_rows, replaced, take_rows, where_rows
+from agent.views import GROUPED_SUM_EDGES, LocalViews, gather_rows, norm_rows, put_rows, replaced, take_rows, where_rows
 
 
 @dataclass(frozen=True)
@@ -263,7 +263,7 @@ def _merged_edge_fields(state: WorldState, links: np.ndarray, removed: np.ndarra
     added_other = (added_keys % robot_count).astype(np.intp)
 
     def merged(old: np.ndarray, new: np.ndarray | float) -> np.ndarray:
-        rows = take_rows(old, source) if old.shape[0] else np.empty((source.shape[0],) + old.shape[1:], old.dtype)
+        rows = gather_rows(old, source) if old.shape[0] else np.empty((source.shape[0],) + old.shape[1:], old.dtype)
         if isinstance(new, np.ndarray):
             put_rows(rows, fresh, new)
         else:
@@ -345,13 +345,13 @@ def _received_rows(received: np.ndarray, state: WorldState) -> tuple[np.ndarray,
     age + 1)``, built as the fresh rows with the (few) lost ones copied back: a row-wise
     select over every edge costs about three times as much."""
     lost = (~received).nonzero()[0]
-    known = take_rows(state.position, state.edge_other)
-    known_velocity = take_rows(state.velocity, state.edge_other)
+    known = gather_rows(state.position, state.edge_other)
+    known_velocity = gather_rows(state.velocity, state.edge_other)
     age = np.zeros(received.shape[0], dtype=state.edge_age_ticks.dtype)
     if lost.size:
-        put_rows(known, lost, take_rows(state.edge_known_position, lost))
-        put_rows(known_velocity, lost, take_rows(state.edge_known_velocity, lost))
-        age[lost] = take_rows(state.edge_age_ticks, lost) + 1
+        put_rows(known, lost, gather_rows(state.edge_known_position, lost))
+        put_rows(known_velocity, lost, gather_rows(state.edge_known_velocity, lost))
+        age[lost] = gather_rows(state.edge_age_ticks, lost) + 1
     return known, known_velocity, age
 
 

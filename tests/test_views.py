@@ -296,3 +296,23 @@ def test_own_speed_is_norm_rows_of_the_views_velocity_kept_with_it(seed, robots,
     half = velocity[: robots // 2] if given_velocity else None
     fewer = replaced(views, position=views.position[: robots // 2], velocity=half)
     assert fewer.own_speed().tobytes() == norm_rows(fewer.own_velocity()).tobytes()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 50), st.integers(0, 200), st.sampled_from(["f8", "f8x2", "i8", "b1"]),
+       st.booleans())
+def test_gather_rows_is_take_rows_for_indices_in_range(seed, size, count, kind, negative):
+    """agent.views.gather_rows (numpy's wrap mode) gives the very rows, dtype and shape of
+    take_rows (the default raise mode) for every index in -len..len-1: 1-D and (E, 2) values,
+    float, int and bool, empty values and indices, negative entries."""
+    from agent.views import gather_rows, take_rows
+
+    rng = np.random.default_rng(seed)
+    shape = (size, 2) if kind == "f8x2" else (size,)
+    values = {"f8": rng.normal(size=shape), "f8x2": rng.normal(size=shape),
+              "i8": rng.integers(-5, 5, size=shape), "b1": rng.random(shape) < 0.5}[kind]
+    if size == 0:
+        count = 0
+    index = rng.integers(-size if negative else 0, max(size, 1), size=count).astype(np.intp)
+    got, expected = gather_rows(values, index), take_rows(values, index)
+    assert got.dtype == expected.dtype and got.shape == expected.shape and got.tobytes() == expected.tobytes()
