@@ -24,13 +24,14 @@ O(m) for m neighbours + obstacles, with no leave-one-out products.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from agent.views import (LocalViews, norm_rows, scale_rows, segment_sum, segment_sum_scaled, squared_norm_rows,
-                         take_rows)
+from agent.views import (LocalViews, gather_rows, norm_rows, scale_rows, segment_sum, segment_sum_scaled,
+                         squared_norm_rows, take_rows)
 
 # Constraint values are clamped to this before taking logs: a robot on or beyond a
 # constraint boundary (possible only without the guard, in sampled time) sees a huge but
@@ -64,7 +65,7 @@ class PotentialTerms:
 def potential_terms(views: LocalViews, comm_range: float, k: float) -> PotentialTerms:
     """gamma, beta, alpha, log G and log D of eqs. (5)-(11) for every robot of ``views``."""
     n = views.robot_count
-    link_offset = take_rows(views.position, views.link_owner)
+    link_offset = gather_rows(views.position, views.link_owner)
     if link_offset.dtype == np.float64:  # q_i - q_j in place (the same values; one (E, 2) array fewer)
         link_offset -= views.link_position
     else:
@@ -150,7 +151,7 @@ def log_scaled_gradient_and_weights(views: LocalViews, comm_range: float, k: flo
     terms = potential_terms(views, comm_range, k)
     gamma_over_k = terms.gamma / k
     n = views.robot_count
-    pi_over_g = take_rows(gamma_over_k, views.link_owner)  # 1 + gamma / (k beta), in one array
+    pi_over_g = gather_rows(gamma_over_k, views.link_owner)  # 1 + gamma / (k beta), in one array
     pi_over_g /= terms.beta
     pi_over_g += 1.0
     delta_over_g = take_rows(gamma_over_k, views.obstacle_owner) / terms.alpha
@@ -205,6 +206,20 @@ def braking_travel(speed: np.ndarray, max_accel: float, tick_s: float) -> np.nda
         return np.zeros_like(speed)
     excess = np.maximum(speed - 0.5 * max_accel * tick_s, 0.0)
     return excess * excess / (2.0 * max_accel)
+
+
+def braking_travel_of(speed: float, max_accel: float, tick_s: float) -> float:
+    """``braking_travel`` of one speed [m/s] as a float [m]: ``float(braking_travel(np.array(
+    [speed]), max_accel, tick_s)[0])``, kept for positive arguments (the guard and the fast law
+    ask for beta(V) of the same V, a and h several times a tick; each asking built an array)."""
+    if speed > 0 and max_accel > 0 and tick_s > 0:  # no zero, of either sign, and no NaN in a key
+        return _kept_braking_travel(speed, max_accel, tick_s)
+    return float(braking_travel(np.array([speed]), max_accel, tick_s)[0])
+
+
+@functools.lru_cache(maxsize=64)
+def _kept_braking_travel(speed: float, max_accel: float, tick_s: float) -> float:
+    return float(braking_travel(np.array([speed]), max_accel, tick_s)[0])
 
 
 def brake(velocity: np.ndarray, max_accel: float, tick_s: float, speed: np.ndarray | None = None) -> np.ndarray:

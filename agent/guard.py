@@ -128,7 +128,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from agent.control import accelerate_toward, brake, braking_travel
+from agent.control import accelerate_toward, brake, braking_travel, braking_travel_of
 from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of the guard's API
     EPS,
     Constraints,
@@ -143,7 +143,7 @@ from agent.guard_sets import (  # noqa: F401 - the sets and searches are part of
     unit,
     with_accel_disk,
 )
-from agent.views import LocalViews, dot_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
+from agent.views import LocalViews, dot_rows, gather_rows, norm_rows, put_rows, scale_rows, take_rows, where_rows
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from agent.brain import ControllerSettings
@@ -271,7 +271,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     owner = views.link_owner
     own = take_rows(views.position, owner)
     age = views.ages().astype(float)
-    own_speed = take_rows(_norm(views.own_velocity()), owner)
+    own_speed = take_rows(views.own_speed(), owner)
     other, drift, offset, distance, reach_own, center, radius = _shared_disks(
         own, views.link_position, views.link_velocity, age, own_speed, comm_range, margin, max_speed, tick_s,
         max_accel)
@@ -293,7 +293,7 @@ def link_disks(views: LocalViews, comm_range: float, margin: float, max_speed: f
     if not confirmed.all():
         # whatever j does this tick (it may not enforce the link yet): it ends within drift +
         # V h of other, with a reach of at most beta(V); so Psi' <= r - margin
-        worst_reach = float(braking_travel(np.array([max_speed]), max_accel, tick_s)[0])
+        worst_reach = braking_travel_of(max_speed, max_accel, tick_s)
         lone_radius = comm_range - margin - drift - max_speed * tick_s - worst_reach
         lone = ~confirmed & (lone_radius > 0) & (distance + reach_own <= lone_radius)
         lones = lone.nonzero()[0]
@@ -327,7 +327,7 @@ def obstacle_planes(views: LocalViews, robot_radius: float, margin: float, max_a
     owner = views.obstacle_owner
     away = take_rows(views.position, owner) - views.obstacle_center
     distance, outward = unit(away)
-    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
+    reach_own = braking_travel(take_rows(views.own_speed(), owner), max_accel, tick_s)
     clearance = np.minimum(views.obstacle_radius + robot_radius + margin, distance - reach_own)
     # outward . (x - c) - beta' >= clearance  <=>  (-outward) . x + beta' <= -(outward . c + clearance)
     normal = -outward
@@ -354,7 +354,7 @@ def body_planes(
     other, drift = stale_estimate(views.body_position, views.body_velocity, age, max_speed, max_accel, tick_s,
                                   speed=other_speed)
     distance, toward = unit(other - own)
-    reach_own = braking_travel(take_rows(_norm(views.own_velocity()), owner), max_accel, tick_s)
+    reach_own = braking_travel(take_rows(views.own_speed(), owner), max_accel, tick_s)
     reach_other = braking_travel(_speed_bound(views.body_velocity, age, max_speed, max_accel, tick_s,
                                               speed=other_speed), max_accel, tick_s)
     sine = np.minimum(1.0, drift / np.where(distance > 0, distance, 1.0))
@@ -484,41 +484,59 @@ def _best_candidate(position: np.ndarray, velocity: np.ndarray, start: np.ndarra
     feasible[1:], moved[1:] = plain_feasible, plain_moved
     feasible[1:, turning] = found[n:].reshape(turns, turning.size)
     moved[1:, turning] = reached[n:].reshape(turns, turning.size, 2)
+    return _pick_best(feasible, moved, direction, length, start, blocked, best, best_progress)
+
+
+def _pick_best(feasible: np.ndarray, moved: np.ndarray, direction: np.ndarray, length: np.ndarray,
+               start: np.ndarray, blocked: np.ndarray, best: np.ndarray, best_progress: np.ndarray) -> np.ndarray:
+    """``_best_candidate``'s choice among the searched candidates of n robots: ``feasible``
+    (C, n) and ``moved`` (C, n, 2) [m/s] of each copy (the projection, the forward turns in
+    TURNS order, the two sideways ones last), the desired commands' ``length`` (n,) [m/s] and
+    unit ``direction`` (n, 2), the brakes ``start`` (n, 2) [m/s], the ``blocked`` robots (n,),
+    and the plain search's ``best`` (n, 2) [m/s] and its progress ``best_progress`` (n,) [m/s].
+    The picked copy of each robot is read by one flat index (pick n + robot) instead of three
+    (pick, arange) fancy indexings; the same values."""
+    n = best.shape[0]
+    copies = moved.shape[0]
     along = moved[:, :, 0] * direction[:, 0]
     along += moved[:, :, 1] * direction[:, 1]
     along += 0.0  # as np.einsum("kij,ij->ki", moved, direction)
     progress = np.where(feasible, along, -np.inf)
     forward = progress[:-2]
-    top = np.maximum(np.max(forward, axis=0), best_progress)
+    top = np.maximum(forward.max(axis=0), best_progress)
     # Among (nearly) equal progress the most clockwise turn wins: a robot whose progress one
     # constraint limits slides round what blocks it, to the right.
     tied = forward >= top - 1e-9 * np.abs(top) - 1e-15
-    pick = np.argmax(np.where(tied, PREFERENCE[:, None], -1), axis=0)
-    picked = forward[pick, np.arange(n)]
-    better = (picked > best_progress) | (tied[pick, np.arange(n)] & (pick > 0) & blocked & (picked > 0))
-    best = np.where(better[:, None], moved[pick, np.arange(n)], best)
+    pick = np.where(tied, PREFERENCE[:, None], -1).argmax(axis=0)
+    flat = pick * n
+    flat += np.arange(n)  # the picked copy of each robot in the (copies, n) layout
+    picked = forward.reshape(-1).take(flat)
+    better = (picked > best_progress) | (tied.reshape(-1).take(flat) & (pick > 0) & blocked & (picked > 0))
+    best = where_rows(better, moved.reshape(-1, 2).take(flat, axis=0), best)
     best_progress = np.where(better, picked, best_progress)
     # A sideways step makes no progress by itself: take it (right first) only when nothing
     # else moves a blocked robot forward.
     stuck = blocked & (best_progress <= 1e-3 * length)
     for side in (copies - 2, copies - 1) if stuck.any() else ():
         moves = stuck & feasible[side] & (_norm(moved[side] - start) > 1e-2 * length)
-        best = np.where(moves[:, None], moved[side], best)
+        best = where_rows(moves, moved[side], best)
         stuck &= ~moves
     return best
 
 
 def guarded_velocity(position: np.ndarray, velocity: np.ndarray, desired: np.ndarray, sets: Constraints,
-                     motion: Motion, liveness_sets: Callable[[np.ndarray], Constraints] | None = None) -> np.ndarray:
+                     motion: Motion, liveness_sets: Callable[[np.ndarray], Constraints] | None = None,
+                     speed: np.ndarray | None = None) -> np.ndarray:
     """The command each robot takes, (N, 2) [m/s], for the law's ``desired`` (capped)
     command and the commands ``velocity`` of the steps in progress: the target (desired,
     within the acceleration disk) searched from the brake, or, for robots it stops short, the
     best of the liveness candidates; the brake for robots that must hold or whose choice
     fails the exact check (module docstring). ``liveness_sets(robots)``: the constraints of
     those robots for their candidates (default: theirs of ``sets``), when ``sets`` leaves out
-    constraints that bind no command within the acceleration disk."""
+    constraints that bind no command within the acceleration disk. ``speed``: |velocity| (N,)
+    [m/s] when the caller has it already (``LocalViews.own_speed``)."""
     h, a = motion.tick_s, motion.max_accel
-    speed = _norm(velocity)
+    speed = _norm(velocity) if speed is None else speed
     start = brake(velocity, a, h, speed)
     target = limit_turn(velocity, accelerate_toward(velocity, desired, a, h), speed)
     feasible, s = segment_fraction(position, start, target, sets, h, a)
@@ -556,11 +574,11 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     v, h, m, a = settings.max_speed, settings.tick_s, settings.margin, settings.max_accel
     if not (math.isfinite(a) and math.isfinite(v)) or owner.size == 0:
         return np.zeros(owner.shape[0], dtype=bool)
-    own_speed = _norm(views.own_velocity())
+    own_speed = views.own_speed()
     fastest = own_speed + a * h
     # per robot: how far its next point can get from q_i plus its largest reach, less beta_i / 2
     spread = h * fastest + braking_travel(fastest, a, h) - 0.5 * braking_travel(own_speed, a, h)
-    worst_reach = float(braking_travel(np.array([v]), a, h)[0])
+    worst_reach = braking_travel_of(v, a, h)
     limit = 0.5 * (settings.comm_range - 2.0 * m - worst_reach) - SLACK_M
     # A fresh link: d / 2 + spread <= limit, compared as d^2 <= (2 (limit - spread))^2 per robot
     # (SLACK_RESERVE_M less, so that rounding can only call a link binding, never slack).
@@ -568,18 +586,18 @@ def slack_links(views: LocalViews, settings: "ControllerSettings") -> np.ndarray
     room_sq = np.where(room > 0, room * room, -1.0)
     # squared_norm_rows(link_position - position[owner]) in one (E, 2) array, in place (no
     # fresh (E, 2) temporaries: at thousands of links each costs its page faults)
-    squares = take_rows(views.position, owner)
+    squares = gather_rows(views.position, owner)
     np.subtract(views.link_position, squares, out=squares)
     np.multiply(squares, squares, out=squares)
     distance_sq = squares[:, 0] + squares[:, 1]
-    slack = distance_sq <= take_rows(room_sq, owner)
+    slack = distance_sq <= gather_rows(room_sq, owner)
     age = views.ages()
     stale = (age > 0).nonzero()[0]
     if stale.size:  # a stale state moves the bound on: as it was, for those links alone
-        travel = take_rows(age, stale) * h
-        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(take_rows(views.link_velocity, stale))
+        travel = gather_rows(age, stale) * h
+        moved = 0.0 if views.link_velocity is None else 0.25 * travel * norm_rows(gather_rows(views.link_velocity, stale))
         # norm_rows(offset[stale]): the root of the same sum of squares
-        bound = 0.5 * np.sqrt(take_rows(distance_sq, stale)) + take_rows(spread, take_rows(owner, stale)) \
+        bound = 0.5 * np.sqrt(gather_rows(distance_sq, stale)) + gather_rows(spread, gather_rows(owner, stale)) \
             + (moved + 0.5 * v * travel)
         slack[stale] = bound <= limit
     slack &= views.confirmed()
@@ -659,7 +677,7 @@ def _with_slack_links(views: LocalViews, sets: Constraints, slack: np.ndarray, r
     _, _, _, distance, reach_own, slack_center, slack_radius = _shared_disks(
         own, take_rows(views.link_position, rows),
         None if views.link_velocity is None else take_rows(views.link_velocity, rows),
-        take_rows(views.ages(), rows).astype(float), _norm(take_rows(views.own_velocity(), owner)),
+        take_rows(views.ages(), rows).astype(float), take_rows(views.own_speed(), owner),
         settings.comm_range, settings.margin, settings.max_speed, settings.tick_s, settings.max_accel)
     outside = (slack_radius <= 0) | (0.5 * distance + reach_own > slack_radius)
     if outside.any() or not take_rows(views.confirmed(), rows).all():  # pragma: no cover - not seen
@@ -701,7 +719,7 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     motion = Motion(settings.tick_s, settings.max_speed, settings.max_accel)
     if views.link_owner.shape[0] < SLACK_SPLIT_LINKS:
         sets = constraints(views, settings)
-        return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion)
+        return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, speed=views.own_speed())
     slack = slack_links(views, settings)
     binding = (~slack).nonzero()[0]
     sets = constraints(views.with_link_rows(binding, with_groups=False), settings)  # no sums over links
@@ -709,4 +727,5 @@ def limit_velocity(views: LocalViews, velocity: np.ndarray, settings: "Controlle
     def all_constraints(robots: np.ndarray) -> Constraints:
         return _with_slack_links(views, sets, slack, robots, settings)
 
-    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints)
+    return guarded_velocity(views.position, views.own_velocity(), capped, sets, motion, all_constraints,
+                            speed=views.own_speed())

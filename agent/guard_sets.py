@@ -24,6 +24,9 @@ from agent.views import dot_rows, norm_rows, put_rows, scale_rows, squared_norm_
 EPS = 1e-9
 # Rounds of projection onto the most violated constraint (liveness candidate).
 PROJECTION_ROUNDS = 6
+# The least positive double (a subnormal): ``project``'s per-robot maximum starts there, so a
+# violation >= it is one > 0.
+_LEAST_POSITIVE = float(np.nextafter(0.0, 1.0))
 _EMPTY_INDEX = np.zeros(0, dtype=np.intp)
 
 
@@ -134,15 +137,23 @@ def _disk_interval_quiet(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.nd
     root = np.sqrt(np.maximum(disc, 0.0))
     t = -(qb + np.where(qb >= 0, root, -root))
     linear = np.abs(qa) <= 1e-12 * np.maximum(p1_sq + b * b, 1e-300)
-    first = np.where(linear, -qc / (2.0 * qb), t / qa)
-    second = np.where(linear, first, qc / t)
+    # both roots in one (2, M) array, tested together: row 0 the first,
+    # np.where(linear, -qc / (2 qb), t / qa), row 1 the second, np.where(linear, first, qc / t)
+    roots = np.empty((2, qa.shape[0]))
+    first, second = roots
+    np.divide(t, qa, out=first)
+    np.copyto(first, -qc / (2.0 * qb), where=linear)
+    np.divide(qc, t, out=second)
+    np.copyto(second, first, where=linear)
     real = (disc >= 0) | linear
     floor = -1e-12 * (np.abs(a) + np.abs(b) + 1.0)
     # the roots s with a - b s >= 0 (|p0 + s p1| = a - b s needs it), in [0, 1] (so finite)
-    valid_first = real & (a - b * first >= floor) & (first >= 0.0) & (first <= 1.0)
-    valid_second = real & (a - b * second >= floor) & (second >= 0.0) & (second <= 1.0)
-    low_root = np.minimum(np.where(valid_first, first, np.inf), np.where(valid_second, second, np.inf))
-    high_root = np.maximum(np.where(valid_first, first, -np.inf), np.where(valid_second, second, -np.inf))
+    valid = a - b * roots >= floor
+    valid &= roots >= 0.0
+    valid &= roots <= 1.0
+    valid &= real
+    low_root = np.minimum(*np.where(valid, roots, np.inf))  # np.minimum(first or inf, second or inf)
+    high_root = np.maximum(*np.where(valid, roots, -np.inf))
     start_in, end_in = f0 <= 0, f1 <= 0
     lo = np.where(start_in, 0.0, np.minimum(low_root, np.where(end_in, 1.0, np.inf)))
     hi = np.where(end_in, 1.0, np.maximum(high_root, np.where(start_in, 0.0, -np.inf)))
@@ -191,11 +202,20 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
     lo = np.zeros(n)
     hi = np.empty(n)
     hi.fill(1.0)
-    speed_start, speed_end = _norm(start), _norm(end)
-    beta_start = braking_travel(speed_start, max_accel, tick_s)
-    beta_end = braking_travel(speed_end, max_accel, tick_s)
-    x_start = position + tick_s * start
-    x_end = position + tick_s * end
+    # Both ends of every segment in one array each (the same values, elementwise, in half the
+    # calls): commands (2, N, 2) [m/s], their speeds and reaches (2, N) [m/s, m], the next
+    # points (2, N, 2) [m]; row 0 the start, row 1 the end.
+    ends = np.empty((2, n, 2))
+    ends[0] = start
+    ends[1] = end
+    squares = ends * ends
+    speed = squares[:, :, 0] + squares[:, :, 1]
+    np.sqrt(speed, out=speed)  # norm_rows of each end
+    beta = braking_travel(speed, max_accel, tick_s)
+    points = tick_s * ends
+    points += position  # position + tick_s * end
+    speed_start, speed_end, beta_start, beta_end = speed[0], speed[1], beta[0], beta[1]
+    x_start, x_end = points[0], points[1]
     free = 0.5 * max_accel * tick_s if math.isfinite(max_accel) else math.inf  # beta = 0 up to this speed
     knee = np.where((speed_start < free) & (speed_end > free),
                     (free - speed_start) / np.where(speed_end > speed_start, speed_end - speed_start, 1.0), 0.0)
@@ -211,11 +231,16 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
         reach_all = sets.disk_reach_or_zero()
         radius_all = sets.disk_radius - EPS
         o_all = sets.disk_owner
-        end_value = _norm(take_rows(x_end, o_all) - sets.disk_center) + reach_all * take_rows(beta_end, o_all) \
-            - radius_all
-        start_value = _norm(take_rows(x_start, o_all) - sets.disk_center) \
-            + reach_all * take_rows(beta_start, o_all) - radius_all
-        active = ((end_value > 0) | (start_value > 0)).nonzero()[0]
+        # |x - centre| + reach beta - radius at both ends (2, K) (norm_rows of the offsets)
+        offset_at_ends = points.take(o_all, axis=1)
+        offset_at_ends -= sets.disk_center
+        np.multiply(offset_at_ends, offset_at_ends, out=offset_at_ends)
+        value = offset_at_ends[:, :, 0] + offset_at_ends[:, :, 1]
+        np.sqrt(value, out=value)
+        value += reach_all * beta.take(o_all, axis=1)
+        value -= radius_all
+        violated = value > 0
+        active = np.logical_or(violated[0], violated[1]).nonzero()[0]
         if active.size:
             o, reach, radius = take_rows(o_all, active), take_rows(reach_all, active), take_rows(radius_all, active)
             start_o = take_rows(x_start, o)
@@ -241,10 +266,15 @@ def _segment_fraction_quiet(position: np.ndarray, start: np.ndarray, end: np.nda
         reach_all = sets.plane_reach_or_zero()
         o_all = sets.plane_owner
         limit_all = sets.plane_offset - EPS
-        n0_all = dot_rows(sets.plane_normal, take_rows(x_start, o_all)) - limit_all
-        n1_all = dot_rows(sets.plane_normal, take_rows(x_end, o_all)) - limit_all
-        active = ((n0_all + reach_all * take_rows(beta_start, o_all) > 0)
-                  | (n1_all + reach_all * take_rows(beta_end, o_all) > 0)).nonzero()[0]
+        # normal . x - limit at both ends (2, P) (dot_rows, its + 0.0 included)
+        products = points.take(o_all, axis=1)
+        np.multiply(sets.plane_normal, products, out=products)
+        along = products[:, :, 0] + products[:, :, 1]
+        along += 0.0
+        along -= limit_all
+        n0_all, n1_all = along[0], along[1]
+        violated = along + reach_all * beta.take(o_all, axis=1) > 0
+        active = np.logical_or(violated[0], violated[1]).nonzero()[0]
         if active.size:
             o, reach = take_rows(o_all, active), take_rows(reach_all, active)
             n0, n1 = take_rows(n0_all, active), take_rows(n1_all, active)
@@ -314,30 +344,41 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
     y = points.copy()
     # Each round as the plain version (``_project_plain`` in tests/test_guard.py) in fewer
     # calls: the offsets of the disks and the half-planes' normals in one array (the unit
-    # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane).
+    # vector of the chosen constraint alone, divided by its length, 1.0 for a half-plane), the
+    # squares and products written into arrays kept over the rounds, and the most violated
+    # constraint found as the one >= a per-robot maximum that starts at the least positive
+    # double (``_LEAST_POSITIVE``: >= it is > 0; the plain version's start at 0 and test > 0).
     offset = np.empty((owner.shape[0], 2))
     offset[k:] = sets.plane_normal
+    squares = np.empty((k, 2))
+    products = np.empty((owner.shape[0] - k, 2))
     length = np.empty(owner.shape[0])
     length.fill(1.0)
     violation = np.empty(owner.shape[0])
-    dx, dy, plane_x, plane_y = offset[:k, 0], offset[:k, 1], sets.plane_normal[:, 0], sets.plane_normal[:, 1]
+    disk_offset, disk_squares, disk_length = offset[:k], squares, length[:k]
+    plane_violation = violation[k:]
+    least_positive = np.empty(n)
+    least_positive.fill(_LEAST_POSITIVE)
+    none_picked = np.empty(n, dtype=np.intp)
+    none_picked.fill(-1)
     for _ in range(rounds):
         at = y.take(owner, axis=0)  # each constraint's robot's point: disks first, then half-planes
-        np.subtract(at[:k], sets.disk_center, out=offset[:k])
-        np.sqrt(dx * dx + dy * dy, out=length[:k])
-        np.subtract(length[:k], disk_limit, out=violation[:k])
-        along = plane_x * at[k:, 0]
-        along += plane_y * at[k:, 1]
-        along += 0.0  # as dot_rows
-        np.subtract(along, plane_limit, out=violation[k:])
-        worst = np.zeros(n)
+        np.subtract(at[:k], sets.disk_center, out=disk_offset)
+        np.multiply(disk_offset, disk_offset, out=disk_squares)
+        np.add(disk_squares[:, 0], disk_squares[:, 1], out=disk_length)
+        np.sqrt(disk_length, out=disk_length)
+        np.subtract(disk_length, disk_limit, out=violation[:k])
+        # normal . point - limit (dot_rows less its + 0.0: a -0 violation is not > 0 either way)
+        np.multiply(sets.plane_normal, at[k:], out=products)
+        np.add(products[:, 0], products[:, 1], out=plane_violation)
+        plane_violation -= plane_limit
+        worst = least_positive.copy()
         np.maximum.at(worst, owner, violation)
-        candidates = ((violation > 0) & (violation == worst.take(owner))).nonzero()[0]
+        candidates = (violation >= worst.take(owner)).nonzero()[0]
         if candidates.size == 0:
             break
-        pick = np.empty(n, dtype=np.intp)  # np.full(n, -1) without its Python-level wrapper
-        pick.fill(-1)
-        pick[owner.take(candidates)] = candidates  # one most violated constraint per robot
+        pick = none_picked.copy()  # np.full(n, -1) without its Python-level wrapper
+        pick[owner.take(candidates)] = candidates  # one most violated constraint per robot: the last listed
         chosen = pick[pick >= 0]
         moved = owner.take(chosen)
         # disk: radially (``unit`` of its offset: (1, 0) at length 0), half-plane: along its normal
@@ -346,7 +387,7 @@ def project(points: np.ndarray, sets: Constraints, reach: np.ndarray | None = No
         at_centre = (chosen_length == 0).nonzero()[0]
         if at_centre.size:
             toward[at_centre] = (1.0, 0.0)
-        y[moved] = y.take(moved, axis=0) + (-violation.take(chosen))[:, None] * toward
+        put_rows(y, moved, y.take(moved, axis=0) + (-violation.take(chosen))[:, None] * toward)
     return y
 
 
