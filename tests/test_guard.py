@@ -874,6 +874,35 @@ def test_segment_fraction_is_the_plain_search_bit_for_bit(seed, robots, knees, a
         assert a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
 
 
+@pytest.mark.parametrize("kind", ["disk", "plane"])
+def test_segment_fraction_solves_a_reach_constraint_broken_only_by_the_fast_ends_braking(kind):
+    """Which constraints segment_fraction solves is decided at the segment's two ends, each with
+    its own braking travel: from standing (beta 0) to 3 m/s (beta(3) = 0.1 m at a = 20, h = 0.1)
+    the end point x = 0.3 m is inside the bound (0.35 m) but x + beta(3) is not. Judged with the
+    ends' travels swapped, neither end would look broken and the whole segment would pass."""
+    tick, accel, bound = 0.1, 20.0, 0.35
+    empty_index, empty_points = np.zeros(0, dtype=int), np.zeros((0, 2))
+    if kind == "disk":  # |x - 0| + beta <= bound
+        sets = guard.Constraints(disk_owner=np.array([0]), disk_center=np.zeros((1, 2)), disk_radius=np.array([bound]),
+                                 disk_reach=np.array([1.0]), plane_owner=empty_index, plane_normal=empty_points,
+                                 plane_offset=np.zeros(0), plane_reach=np.zeros(0), hold=np.array([False]))
+    else:  # (1, 0) . x + beta <= bound
+        sets = guard.Constraints(disk_owner=empty_index, disk_center=empty_points, disk_radius=np.zeros(0),
+                                 disk_reach=np.zeros(0), plane_owner=np.array([0]), plane_normal=np.array([[1.0, 0.0]]),
+                                 plane_offset=np.array([bound]), plane_reach=np.array([1.0]), hold=np.array([False]))
+    position, start, end = np.zeros((1, 2)), np.zeros((1, 2)), np.array([[3.0, 0.0]])
+    assert 3.0 * tick < bound < 3.0 * tick + float(braking_travel(np.array([3.0]), accel, tick)[0])
+    feasible, fraction = guard_sets.segment_fraction(position, start, end, sets, tick, accel)
+    expected = _segment_fraction_as_was(position, start, end, sets, tick, accel)
+    assert feasible[0] and 0.0 < fraction[0] < 1.0, fraction
+    assert feasible.tobytes() == expected[0].tobytes() and fraction.tobytes() == expected[1].tobytes()
+    # the command it allows keeps the braking bound
+    command = start + fraction[0] * (end - start)
+    speed = float(np.linalg.norm(command))
+    reach_m = float(braking_travel(np.array([speed]), accel, tick)[0])
+    assert float(np.linalg.norm(position + tick * command)) + reach_m <= bound + 1e-9
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 60))
 def test_disk_interval_is_the_version_before_bit_for_bit(seed, rows):
