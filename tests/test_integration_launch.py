@@ -115,6 +115,57 @@ def test_launch_through_one_router_converges_as_the_mesh_does(tmp_path):
         assert seen == set(robots) - {robot}, (robot, seen)
 
 
+def _process_with(*words: str) -> int | None:
+    """The pid of a running process whose command line holds every one of ``words``."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            command = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if all(word in command for word in words):
+            return int(entry.name)
+    return None
+
+
+def test_a_router_killed_mid_launch_isolates_every_agent_breaks_no_link_and_fails_the_launch(tmp_path):
+    # The router is the one Zenoh node every agent goes through: kill it hard mid-run. Each
+    # agent must see everyone go at once (isolated: nobody declared dead), the datagram states
+    # keep the links, and the launch is a run that failed (exit 3), naming the router.
+    logs = tmp_path / "logs"
+    launcher = subprocess.Popen(
+        [*TETHER, "launch", str(SCENARIOS / "paper9.toml"), "--router", "--time-scale", TIME_SCALE, "--quiet",
+         "--log-dir", str(logs), "--json", str(tmp_path / "out.json")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        robots = [f"r{index}" for index in range(1, 10)]
+
+        def running() -> bool:  # every agent's first stats line: 10 s into its loop, mid-run
+            return all((logs / f"{r}.log").is_file()
+                       and any(e.get("event") == "stats" for e in read_events(logs / f"{r}.log")) for r in robots)
+
+        wait_for(running, 90, "every agent's first stats line")
+        endpoint = next(e for e in read_events(logs / "router.log") if e.get("event") == "listening")["endpoints"][0]
+        router = _process_with("router", "--listen", endpoint)
+        assert router is not None, endpoint
+        os.kill(router, signal.SIGKILL)
+        killed_at = time.time()
+        _, stderr = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 3, stderr[-2000:]
+    assert stderr.strip().splitlines()[-1].startswith("tether launch: router exited early"), stderr[-2000:]
+    for robot in robots:
+        events = read_events(logs / f"{robot}.log")
+        isolated = [e for e in events if e.get("event") == "isolated" and e["ts"] >= killed_at]
+        assert len(isolated) == 1 and isolated[0]["ts"] - killed_at < 2.0, (robot, isolated)
+        stopped = [e for e in events if e.get("event") == "stopped"]
+        assert stopped and stopped[-1]["links_broken"] == 0 and stopped[-1]["dead_declared"] == 0, (robot, stopped)
+
+
 # ------------------------------------------------------------------ kill and restart
 
 
