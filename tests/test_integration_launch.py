@@ -149,8 +149,8 @@ def test_a_router_killed_mid_launch_isolates_every_agent_breaks_no_link_and_fail
         endpoint = next(e for e in read_events(logs / "router.log") if e.get("event") == "listening")["endpoints"][0]
         router = _process_with("router", "--listen", endpoint)
         assert router is not None, endpoint
+        killed_at = time.time()  # before the kill: an agent may log before this process runs again
         os.kill(router, signal.SIGKILL)
-        killed_at = time.time()
         _, stderr = launcher.communicate(timeout=60)
     finally:
         if launcher.poll() is None:
