@@ -153,9 +153,13 @@ def test_a_router_killed_mid_launch_isolates_every_agent_breaks_no_link_and_fail
         os.kill(router, signal.SIGKILL)
         _, stderr = launcher.communicate(timeout=60)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
+        if launcher.poll() is None:  # SIGTERM: the launcher stops its agents (SIGKILL would orphan them)
+            launcher.terminate()
+            try:
+                launcher.wait(30)
+            except subprocess.TimeoutExpired:
+                launcher.kill()
+                launcher.wait()
     assert launcher.returncode == 3, stderr[-2000:]
     assert stderr.strip().splitlines()[-1].startswith("tether launch: router exited early"), stderr[-2000:]
     for robot in robots:
