@@ -175,6 +175,12 @@ def test_one_corrupt_estimate_from_the_drives_process_is_rejected_pose_unchanged
         time.sleep(0.4)  # at rest
         before = hal.read()
         drives.inject("encoder_corrupt")
+        # the signal, the drives' loop and the next cyclic estimate take a moment under load:
+        # wait for the rejection itself, then for more true estimates after it
+        deadline = time.monotonic() + 5.0
+        while hal.counters["implausible_estimates"] == 0 and time.monotonic() < deadline:
+            hal.read()
+            time.sleep(0.02)
         time.sleep(0.2)
         after = hal.read()
         assert (after.x_m, after.y_m, after.heading_rad) == (before.x_m, before.y_m, before.heading_rad)
