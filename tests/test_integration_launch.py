@@ -64,9 +64,12 @@ def test_launch_converges_without_breaking_a_link(tmp_path, scenario):
 
     reference = simulate(load_scenario(SCENARIOS / scenario)).result
     assert set(result) == set(reference)
-    # the distributed run follows the centralised one closely (same brain, same ticks)
-    assert result["rendezvous_time_s"] == pytest.approx(reference["rendezvous_time_s"], rel=0.1)
+    # the distributed run follows the centralised one closely (same brain, same ticks; a gather
+    # that misses a state, on a loaded machine, moves the exact law's slow final approach)
     stops = agent_stops(tmp_path / "logs")
+    late = {name: (s["gather_misses"], s["skipped_ticks"], s["ticks"]) for name, s in stops.items() if name != "monitor"}
+    assert result["rendezvous_time_s"] == pytest.approx(reference["rendezvous_time_s"], rel=0.1), \
+        f"gather misses, skipped ticks, ticks per agent: {late}"
     robots = [name for name in stops if name != "monitor"]
     assert len(robots) == result["robots"]
     assert all(stops[r]["links_broken"] == 0 and stops[r]["rejected"] == {} for r in robots)
