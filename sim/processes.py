@@ -70,6 +70,24 @@ def free_dual_ports(count: int, host: str = "127.0.0.1") -> list[int]:
     return ports
 
 
+def stop_process(process: subprocess.Popen, grace_s: float = 5.0) -> int | None:
+    """SIGTERM ``process`` if it still runs, SIGKILL after ``grace_s`` seconds; its return
+    code (None if even SIGKILL left it running for 5 s)."""
+    if process.poll() is None:
+        try:
+            process.terminate()
+            process.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            try:
+                process.wait(5.0)
+            except subprocess.TimeoutExpired:
+                pass
+        except ProcessLookupError:
+            pass
+    return process.returncode
+
+
 @dataclass
 class Child:
     """One started process: its name, the :class:`subprocess.Popen` and its log file."""
@@ -97,15 +115,7 @@ class ProcessGroup:
 
     def stop(self, child: Child, grace_s: float = 5.0) -> int | None:
         """SIGTERM ``child``, SIGKILL after ``grace_s`` seconds; its return code."""
-        if child.process.poll() is None:
-            try:
-                child.process.terminate()
-                child.process.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                child.process.kill()
-                child.process.wait(5.0)
-            except ProcessLookupError:
-                pass
+        stop_process(child.process, grace_s)
         if child.log_file is not None and not child.log_file.closed:
             child.log_file.close()
         return child.process.returncode

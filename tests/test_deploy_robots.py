@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from agent.config import load_agent_config
-from sim.processes import free_ports, free_udp_port, read_events
+from sim.processes import free_ports, free_udp_port, read_events, stop_process
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOTS = sorted((REPO / "deploy" / "robots").glob("*.toml"))
@@ -127,10 +127,4 @@ def test_p3dx_config_runs_with_simulated_drives(tmp_path):
         assert stopped and stopped[0]["hal_fault_ticks"] == 0, read_events(agent_log)[-3:]
     finally:
         for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc, 10.0)

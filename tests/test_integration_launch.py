@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from sim.lab.swarmlab import SwarmRun, wait_for
-from sim.processes import read_events, tether_command
+from sim.processes import read_events, stop_process, tether_command
 
 pytestmark = [pytest.mark.integration, pytest.mark.swarm]
 
@@ -156,13 +156,7 @@ def test_a_router_killed_mid_launch_isolates_every_agent_breaks_no_link_and_fail
         os.kill(router, signal.SIGKILL)
         _, stderr = launcher.communicate(timeout=60)
     finally:
-        if launcher.poll() is None:  # SIGTERM: the launcher stops its agents (SIGKILL would orphan them)
-            launcher.terminate()
-            try:
-                launcher.wait(30)
-            except subprocess.TimeoutExpired:
-                launcher.kill()
-                launcher.wait()
+        stop_process(launcher, 30.0)  # SIGTERM first: the launcher stops its agents (SIGKILL would orphan them)
     assert launcher.returncode == 3, stderr[-2000:]
     assert stderr.strip().splitlines()[-1].startswith("tether launch: router exited early"), stderr[-2000:]
     for robot in robots:
