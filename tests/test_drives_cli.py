@@ -60,7 +60,9 @@ def test_backend_drives_a_real_drives_process(drives_process):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
             sock.sendto(b"\x00not msgpack", (GROUP, port))
-        time.sleep(0.2)
+        deadline = time.monotonic() + 5.0  # the receive thread's moment, longer under load
+        while hal.counters["receive_errors"] == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert hal.health().ok
         assert hal.counters["receive_errors"] >= 1
 
