@@ -1,8 +1,12 @@
 """In-process A/B of ``World.step``: the code of a reference tree (a git worktree of an earlier
 commit) against this tree, on bench/sim_scale.py's 1000-robot scene, step by step.
 
-    PYTHONPATH=. .venv/bin/python bench/sim_step_ab.py --reference ../tree-of-main [--pairs 6]
+    .venv/bin/python bench/sim_step_ab.py --reference ../tree-of-main [--pairs 6]
         [--steps 200] [--guard on] [--probe agent.guard:project,...]
+
+Exit status 0 when the two worlds end in the same state, 1 when they differ (the change is
+not bit for bit), 2 for bad arguments (a reference without agent/ and sim/, counts below 1, a
+probe that names no function).
 
 On a shared host a whole run's speed drifts by +-10 % within minutes (docs/benchmarks.md), far
 more than a change of a few per cent. Here both worlds live in one process and take their steps
@@ -30,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-import bench.sim_scale as sim_scale
+import sim_scale  # bench/sim_scale.py, beside this script
 
 FIELDS = ("position", "heading", "velocity", "links", "edge_owner", "edge_other", "edge_known_position",
           "edge_known_velocity", "edge_age_ticks", "edge_confirmed")
@@ -89,13 +93,29 @@ def main() -> int:
     parser.add_argument("--guard", choices=("on", "off"), default="on")
     parser.add_argument("--probe", default="", help="comma-separated module:function of this tree to run twice")
     args = parser.parse_args()
+    reference = args.reference.resolve()
+    missing = [name for name in ("agent", "sim") if not (reference / name / "__init__.py").is_file()]
+    if missing:
+        parser.error(f"--reference: {reference} has no {' and no '.join(f'{name}/' for name in missing)} package")
+    for flag, value in (("--pairs", args.pairs), ("--steps", args.steps)):
+        if value < 1:
+            parser.error(f"{flag}: must be at least 1, got {value}")
+    targets = list(filter(None, args.probe.split(",")))
+    for target in targets:
+        module_name, _, name = target.partition(":")
+        try:
+            found = callable(getattr(importlib.import_module(module_name), name, None)) if name else False
+        except ImportError:
+            found = False
+        if not found:
+            parser.error(f"--probe: {target!r} is not module:function of this tree")
     with tempfile.TemporaryDirectory() as folder:
-        reference_packages(args.reference.resolve(), Path(folder))
+        reference_packages(reference, Path(folder))
         sys.path.insert(0, folder)
         reference_laws = importlib.import_module("reference_agent.laws")
         reference_laws._loaded["fast"] = importlib.import_module("reference_agent.laws.fast").LAW
         worlds = {"reference": bench_world("reference_", args.guard == "on"), "this": bench_world("", args.guard == "on")}
-        for target in filter(None, args.probe.split(",")):
+        for target in targets:
             probe(target)
         for world in worlds.values():  # warm-up
             world.step()
@@ -121,7 +141,7 @@ def main() -> int:
         print(f"{name:9s} steps/s (CPU): " + " ".join(f"{value:.1f}" for value in values))
     print(f"speed this / reference: median {np.median(ratios):.3f} (least {min(ratios):.3f}, most {max(ratios):.3f}); "
           f"final states equal: {same}")
-    return 0
+    return 0 if same else 1
 
 
 if __name__ == "__main__":
