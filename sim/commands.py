@@ -102,7 +102,7 @@ def run_launch(args: argparse.Namespace) -> int:
     if not args.quiet:
         print_summary(outcome.result, title=f"tether launch: {scenario.name} ({len(scenario.robots)} agent processes)",
                       console=console)
-        for line in agent_summaries(outcome.agents):
+        for line in agent_summaries(outcome.agents, settings.time_scale):
             console.print(line)
     if outcome.failure is not None:  # the result JSON is written; figures of a broken run are not drawn
         from agent.errors import RunFailed

@@ -352,12 +352,32 @@ def make_run_fleet(directory: Path, robot_ids: list[str]) -> Any:
     return make_fleet(directory, list(robot_ids), ["operator"], keep=False)
 
 
-def agent_summaries(agents: list[Child]) -> list[str]:
+#: share of the agents' ticks skipped (the loop woke a whole tick late) above which a launch
+#: says the machine did not keep up
+SKIPPED_TICKS_WARNING = 0.01
+
+
+def agent_summaries(agents: list[Child], time_scale: float = 1.0) -> list[str]:
     """One line per agent that broke a link or declared a neighbour dead (its ``stopped``
-    log event)."""
+    log event), and one for the whole launch when more than :data:`SKIPPED_TICKS_WARNING` of
+    the agents' ticks were skipped: the machine did not keep up at ``time_scale``. A skipped
+    tick, and the gathers that miss with it, leave robots deciding from older states, so such
+    a run is slower than ``tether sim``'s. (Gathers also miss when states are lost, by the
+    scenario's loss or ``--drop``: they alone say nothing of the machine.)"""
     lines = []
+    ticks = missed = skipped = 0
     for child in agents:
         stopped = next((e for e in reversed(read_events(child.log_path)) if e.get("event") == "stopped"), None)
-        if stopped and (stopped.get("links_broken") or stopped.get("dead_declared")):
+        if stopped is None:
+            continue
+        if stopped.get("links_broken") or stopped.get("dead_declared"):
             lines.append(f"agent {child.name}: links broken {stopped['links_broken']}, dead declared {stopped['dead_declared']}")
+        ticks += stopped.get("ticks", 0) + stopped.get("skipped_ticks", 0)
+        skipped += stopped.get("skipped_ticks", 0)
+        missed += stopped.get("gather_misses", 0)
+    if ticks and skipped / ticks > SKIPPED_TICKS_WARNING:
+        lines.append(f"tether launch: this machine did not keep up at --time-scale {time_scale:g}: "
+                     f"{100.0 * skipped / ticks:.1f} % of the agents' ticks were skipped and "
+                     f"{100.0 * missed / ticks:.0f} % missed a neighbour's state, so the robots decided from older "
+                     "states (slower than tether sim); a lower --time-scale gives each tick more time")
     return lines

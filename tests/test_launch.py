@@ -67,3 +67,48 @@ def test_settings_are_checked_before_anything_starts():
         check_settings(scenario, LaunchSettings(time_scale=0.0))
     with pytest.raises(InputError, match=r"hardware backends \(p1\) run in real time"):
         check_settings(load_scenario(CAN_SCENARIO), LaunchSettings(time_scale=2.0))
+
+
+# ---------------------------------------------------------------- the summary after a launch
+
+
+def _agents_with_stops(tmp_path: Path, stops: dict[str, dict]) -> list:
+    import json
+
+    from sim.processes import Child
+
+    agents = []
+    for name, fields in stops.items():
+        log = tmp_path / f"{name}.log"
+        lines = [{"ts": 1.0, "level": "info", "robot": name, "event": "start", "tick": 0}]
+        if fields is not None:
+            lines.append({"ts": 2.0, "level": "info", "robot": name, "event": "stopped", "links_broken": 0,
+                          "dead_declared": 0, **fields})
+        log.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        agents.append(Child(name, None, log))
+    return agents
+
+
+def test_a_launch_whose_agents_skipped_ticks_says_the_machine_did_not_keep_up(tmp_path):
+    from sim.launch import agent_summaries
+
+    agents = _agents_with_stops(tmp_path, {
+        "r1": {"ticks": 900, "skipped_ticks": 100, "gather_misses": 450},
+        "r2": {"ticks": 950, "skipped_ticks": 50, "gather_misses": 400},
+        "r3": None,  # killed: no stopped line, not counted
+    })
+    lines = agent_summaries(agents, time_scale=3.0)
+    assert lines == ["tether launch: this machine did not keep up at --time-scale 3: 7.5 % of the agents' ticks "
+                     "were skipped and 42 % missed a neighbour's state, so the robots decided from older states "
+                     "(slower than tether sim); a lower --time-scale gives each tick more time"]
+
+
+def test_gathers_missed_to_loss_alone_say_nothing_of_the_machine(tmp_path):
+    from sim.launch import agent_summaries
+
+    # --drop 0.3: many gathers miss, no tick skipped (and 1 % skipped is within what a busy
+    # machine does now and then)
+    agents = _agents_with_stops(tmp_path, {
+        "r1": {"ticks": 990, "skipped_ticks": 10, "gather_misses": 600, "links_broken": 1},
+    })
+    assert agent_summaries(agents) == ["agent r1: links broken 1, dead declared 0"]
