@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from agent.hal.can_odrive import CanODrive
+from sim.lab.swarmlab import wait_for
 
 GROUP = "239.74.163.2"  # python-can's UdpMulticastBus.DEFAULT_GROUP_IPv4
 TETHER = Path(sys.executable).with_name("tether")
@@ -60,9 +61,8 @@ def test_backend_drives_a_real_drives_process(drives_process):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
             sock.sendto(b"\x00not msgpack", (GROUP, port))
-        deadline = time.monotonic() + 5.0  # the receive thread's moment, longer under load
-        while hal.counters["receive_errors"] == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        # the receive thread's moment, longer under load
+        wait_for(lambda: hal.counters["receive_errors"] >= 1, 5.0, "the junk datagram counted")
         assert hal.health().ok
         assert hal.counters["receive_errors"] >= 1
 
@@ -179,10 +179,8 @@ def test_one_corrupt_estimate_from_the_drives_process_is_rejected_pose_unchanged
         drives.inject("encoder_corrupt")
         # the signal, the drives' loop and the next cyclic estimate take a moment under load:
         # wait for the rejection itself, then for more true estimates after it
-        deadline = time.monotonic() + 5.0
-        while hal.counters["implausible_estimates"] == 0 and time.monotonic() < deadline:
-            hal.read()
-            time.sleep(0.02)
+        wait_for(lambda: hal.read() and hal.counters["implausible_estimates"] >= 1, 5.0,
+                 "the corrupt estimate rejected")
         time.sleep(0.2)
         after = hal.read()
         assert (after.x_m, after.y_m, after.heading_rad) == (before.x_m, before.y_m, before.heading_rad)

@@ -8,25 +8,25 @@ import time
 from sim.processes import ProcessGroup, stop_process
 
 
-def _python(code: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+def _sleeper(on_sigterm: str) -> subprocess.Popen:
+    """A Python child that handles SIGTERM with ``on_sigterm`` (a handler expression), then
+    sleeps a minute; returned once its handler is in place."""
+    code = ("import signal, sys, time\n"
+            f"signal.signal(signal.SIGTERM, {on_sigterm})\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(60)")
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert process.stdout.readline().strip() == "ready"
+    return process
 
 
 def test_a_process_that_exits_on_sigterm_is_stopped_by_it():
-    process = _python("import signal, sys, time\n"
-                      "signal.signal(signal.SIGTERM, lambda *_: sys.exit(7))\n"
-                      "print('ready', flush=True)\n"
-                      "time.sleep(60)")
-    assert process.stdout.readline().strip() == "ready"
+    process = _sleeper("lambda *_: sys.exit(7)")
     assert stop_process(process, 10.0) == 7  # its own exit status: SIGTERM, not SIGKILL
 
 
 def test_a_process_that_ignores_sigterm_is_killed_after_the_grace():
-    process = _python("import signal, time\n"
-                      "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-                      "print('ready', flush=True)\n"
-                      "time.sleep(60)")
-    assert process.stdout.readline().strip() == "ready"
+    process = _sleeper("signal.SIG_IGN")
     started = time.monotonic()
     assert stop_process(process, 0.5) == -9  # SIGKILL
     assert 0.5 <= time.monotonic() - started < 5.0
