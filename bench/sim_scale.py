@@ -48,18 +48,24 @@ def scattered_positions(robot_count: int, rng: np.random.Generator) -> np.ndarra
     return rng.uniform(0.0, side_m, size=(robot_count, 2))
 
 
-def measure(robot_count: int, settings: ControllerSettings, seconds: float, horizon: int = 200,
-            obstacles: int = 4) -> dict:
-    """One row: steps/s of CPU and wall time over whole runs of the first ``horizon`` steps
-    (0: one run for ``seconds``), and the mean directed links per robot over those steps."""
+def bench_scene(robot_count: int, obstacles: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The benchmark's scene for ``robot_count`` robots (seeded by it): robot positions (n, 2)
+    [m] (those within 0.5 m of an obstacle's centre left out), obstacle centres (obstacles, 2)
+    [m] and radii (obstacles,) [m]."""
     rng = np.random.default_rng(robot_count)
     positions = scattered_positions(robot_count, rng)
     side_m = COMM_RANGE_M * np.sqrt(np.pi * robot_count / NEIGHBOURS)
     centers = rng.uniform(0.0, side_m, size=(obstacles, 2))
     radii = np.full(obstacles, 0.3)
-    # keep robots out of the obstacles
     keep = np.min(np.linalg.norm(positions[:, None] - centers[None], axis=2), axis=1) > 0.5
-    positions = positions[keep]
+    return positions[keep], centers, radii
+
+
+def measure(robot_count: int, settings: ControllerSettings, seconds: float, horizon: int = 200,
+            obstacles: int = 4) -> dict:
+    """One row: steps/s of CPU and wall time over whole runs of the first ``horizon`` steps
+    (0: one run for ``seconds``), and the mean directed links per robot over those steps."""
+    positions, centers, radii = bench_scene(robot_count, obstacles)
     config = WorldConfig(settings=settings, obstacle_centers=centers, obstacle_radii=radii,
                          sensing_range=COMM_RANGE_M, packet_loss=0.1)
     world = World(config, positions, np.zeros(positions.shape[0]), seed=1)

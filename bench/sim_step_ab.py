@@ -59,14 +59,7 @@ def bench_world(package: str, guard: bool):  # noqa: ANN201 - a World of either 
     world = importlib.import_module(f"{package}sim.world")
     settings = brain.ControllerSettings(law="fast", k=3.0, gain=5.0, max_speed=1.0, comm_range=sim_scale.COMM_RANGE_M,
                                         hysteresis=0.05, tick_s=0.1, margin=0.01, max_accel=2.0, guard=guard)
-    robot_count = 1000
-    rng = np.random.default_rng(robot_count)
-    positions = sim_scale.scattered_positions(robot_count, rng)
-    side_m = sim_scale.COMM_RANGE_M * np.sqrt(np.pi * robot_count / sim_scale.NEIGHBOURS)
-    centers = rng.uniform(0.0, side_m, size=(4, 2))
-    radii = np.full(4, 0.3)
-    keep = np.min(np.linalg.norm(positions[:, None] - centers[None], axis=2), axis=1) > 0.5
-    positions = positions[keep]
+    positions, centers, radii = sim_scale.bench_scene(1000)
     config = world.WorldConfig(settings=settings, obstacle_centers=centers, obstacle_radii=radii,
                                sensing_range=sim_scale.COMM_RANGE_M, packet_loss=0.1)
     return world.World(config, positions, np.zeros(positions.shape[0]), seed=1)
