@@ -486,8 +486,16 @@ class Drives:
             self.stop()
             raise
 
-    def inject(self, fault: str) -> None:
+    def inject(self, fault: str, timeout_s: float = 5.0) -> None:
+        """Send ``fault``'s signal; returns once the drives report ``fault_injected`` for it
+        (AssertionError with the log if they do not within ``timeout_s``)."""
+        before = len(self.events("fault_injected"))
         self.process.send_signal(DRIVE_FAULTS[fault])
+        deadline = time.monotonic() + timeout_s
+        while len(self.events("fault_injected")) == before:
+            assert self.process.poll() is None and time.monotonic() < deadline, \
+                f"no fault_injected report for {fault} within {timeout_s} s: {self.log.read_text(errors='replace')}"
+            time.sleep(0.01)
 
     def stop(self) -> dict[str, dict[str, Any]]:
         """SIGTERM (SIGKILL after 10 s); its reports (``fault_injected``, ``setpoints_zero``,
