@@ -5,11 +5,50 @@ and ``stopped`` log lines (read by ``bench/runtime.py`` and the tests).
 """
 from __future__ import annotations
 
-from collections import deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+
+class Samples:
+    """The last ``capacity`` samples of a timing [s], in a preallocated float64 ring: an
+    append is one item store, and a summary copies one array instead of converting a deque of
+    Python floats (with 400 000 samples that conversion was most of a 16 ms stats line in the
+    tick loop)."""
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity: must be >= 1, got {capacity}")
+        self._values = np.empty(capacity)
+        self._count = 0  # samples ever appended
+
+    @property
+    def capacity(self) -> int:
+        return self._values.shape[0]
+
+    def append(self, value: float) -> None:
+        self._values[self._count % self._values.shape[0]] = value
+        self._count += 1
+
+    def extend(self, values: Iterable[float]) -> None:
+        for value in values:
+            self.append(value)
+
+    def __len__(self) -> int:
+        return min(self._count, self._values.shape[0])
+
+    def array(self) -> np.ndarray:
+        """A copy of the kept samples, oldest first."""
+        capacity = self._values.shape[0]
+        if self._count <= capacity:
+            return self._values[:self._count].copy()
+        start = self._count % capacity
+        return np.concatenate([self._values[start:], self._values[:start]])
+
+    def __iter__(self) -> Iterator[float]:
+        return iter(self.array().tolist())
 
 
 @dataclass
@@ -28,11 +67,11 @@ class RuntimeStats:
     decide_errors: int = 0
     links_broken: int = 0
     dead_declared: int = 0
-    start_lateness_s: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    start_lateness_s: Samples = field(default_factory=lambda: Samples(100_000))
     """Per tick: how late the tick started after its nominal wall time (jitter)."""
-    loop_time_s: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    loop_time_s: Samples = field(default_factory=lambda: Samples(100_000))
     """Per tick: from the tick's nominal start to the HAL command."""
-    latency_s: deque = field(default_factory=lambda: deque(maxlen=200_000))
+    latency_s: Samples = field(default_factory=lambda: Samples(200_000))
     """Per fresh neighbour state: receive time minus the sender's publish time (same clock)."""
 
     def count_mode(self, mode: str, hal_fault: bool) -> None:
@@ -84,14 +123,13 @@ def percentiles(values: np.ndarray, quantiles_percent: tuple[float, ...]) -> lis
             for position, low, high in zip(positions, below, above)]
 
 
-def _p50_p99_ms(values: deque) -> tuple[float | None, float | None]:
+def _p50_p99_ms(values: Samples) -> tuple[float | None, float | None]:
     """The 50th and 99th percentiles of ``values`` [s] in milliseconds, rounded to 1 us (None,
-    None when empty). One copy of the deque and one selection for both (the stats line runs
-    in the tick loop: with full deques, 400 000 samples, it took 21 ms with a copy and a
-    ``np.percentile`` per percentile)."""
-    if not values:
+    None when empty). One copy of the samples and one selection for both (the stats line runs
+    in the tick loop)."""
+    if not len(values):
         return None, None
-    p50, p99 = percentiles(np.fromiter(values, float, count=len(values)), (50.0, 99.0))
+    p50, p99 = percentiles(values.array(), (50.0, 99.0))
     return round(p50 * 1000, 3), round(p99 * 1000, 3)
 
 

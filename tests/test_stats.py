@@ -1,7 +1,7 @@
 """agent/stats.py: what the loop counts, the summary of the stats log line, its period."""
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent.stats import Every, RuntimeStats, percentiles, transport_counters
+from agent.stats import Every, RuntimeStats, Samples, percentiles, transport_counters
 
 
 def test_modes_are_counted_hal_fault_holds_separately():
@@ -33,6 +33,24 @@ def test_summary_gives_percentiles_in_milliseconds_and_none_before_any_sample():
                              "hal_fault_ticks", "decide_errors", "links_broken", "dead_declared",
                              "jitter_p50_ms", "jitter_p99_ms", "loop_p50_ms", "loop_p99_ms",
                              "latency_p50_ms", "latency_p99_ms"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(capacity=st.integers(1, 8), values=st.lists(st.floats(-1e3, 1e3), max_size=30))
+def test_samples_keep_the_last_capacity_values_oldest_first_as_a_bounded_deque(capacity, values):
+    samples, reference = Samples(capacity), deque(maxlen=capacity)
+    for value in values:
+        samples.append(value)
+        reference.append(value)
+        assert len(samples) == len(reference)
+    assert samples.array().tolist() == list(reference) == list(samples)
+    samples.array().fill(0.5)  # a copy: what the summary partitions leaves the ring as it was
+    assert samples.array().tolist() == list(reference)
+
+
+def test_samples_refuse_a_capacity_below_one():
+    with pytest.raises(ValueError, match="capacity"):
+        Samples(0)
 
 
 @dataclass
