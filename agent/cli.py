@@ -34,7 +34,7 @@ import argparse
 import importlib
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence
 
 from agent.errors import InputError, RunFailed
 
@@ -434,9 +434,18 @@ class _VersionAction(argparse.Action):
         parser.exit(EXIT_OK)
 
 
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit 2), naming the command and
+    pointing at its ``--help``, instead of argparse's usage block and error line. Subcommand
+    parsers are made of the same class."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The whole command line (imports nothing beyond argparse)."""
-    parser = argparse.ArgumentParser(prog="tether", description="tether: connectivity-preserving rendezvous for robot swarms")
+    parser = OneLineArgumentParser(prog="tether", description="tether: connectivity-preserving rendezvous for robot swarms")
     parser.add_argument("--version", action=_VersionAction,
                         help="print tether's version (and zenoh's, Python's, the platform) and exit")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

@@ -11,13 +11,13 @@ Then a markdown table (docs/reliability.md, Trust, has one).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import tempfile
 import time
 from pathlib import Path
 
+from agent.cli import OneLineArgumentParser
 from agent.scenario import load_scenario
 from sim.lab import netns
 from sim.lab.swarmlab import TETHER, SwarmRun
@@ -55,7 +55,7 @@ def trial(loss: int, datagrams: bool) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--loss", type=int, nargs="+", default=[0, 30, 50], metavar="PERCENT")
     parser.add_argument("--trials", type=int, default=2)
     args = parser.parse_args()

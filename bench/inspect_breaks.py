@@ -12,13 +12,13 @@ Result metrics).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
+from agent.cli import OneLineArgumentParser
 from sim.lab.recording import load_mcap
 from sim.processes import read_events
 
@@ -85,7 +85,7 @@ def inspect(folder: Path, comm_range: float = 4.05, tick_s: float = 0.1) -> dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path)
     args = parser.parse_args(argv)
     for folder in args.folders:

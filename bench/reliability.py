@@ -10,7 +10,6 @@ skipped elsewhere, with the reason in the table. Fuzz counts come from sim/lab/f
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from agent.cli import OneLineArgumentParser
 from sim.lab import fuzzing, netns
 from sim.lab.recording import load_mcap
 from sim.lab.canlab import agent_stop_run
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--write", type=Path, help="write the markdown report here")
     parser.add_argument("--trials", type=int, default=1)
     parser.add_argument("--fuzz", type=int, default=100_000, help="fuzzed inputs in total")

@@ -15,7 +15,6 @@ With --write-docs the table replaces the section between ``<!-- bench:runtime --
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import psutil
 
+from agent.cli import OneLineArgumentParser
 from sim.processes import ProcessGroup, free_dual_ports, free_ports, read_events, tether_command
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,7 +301,7 @@ def write_docs(text: str) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[3, 9, 25])
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement time per case [s]")
     parser.add_argument("--repeats", type=int, default=1, metavar="K",

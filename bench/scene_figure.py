@@ -11,9 +11,10 @@ size and colour. Needs matplotlib and protobuf (`pip install -e '.[test]'`).
 """
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
+
+from agent.cli import OneLineArgumentParser
 
 
 def scene_updates(path: Path) -> list[tuple[int, object]]:
@@ -88,7 +89,7 @@ def draw(update, out: Path, title: str) -> Path:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("recording", type=Path)
     parser.add_argument("--at", type=float, default=3.0, help="seconds after the first scene (default 3)")
     parser.add_argument("--out", type=Path, default=Path("docs/figures/foxglove-scene.png"))

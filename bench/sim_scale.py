@@ -20,7 +20,6 @@ method before 2026-12-16).
 """
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import os
 import platform
@@ -34,6 +33,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from agent.cli import OneLineArgumentParser
 from agent.brain import ControllerSettings
 from sim.world import World, WorldConfig
 
@@ -109,7 +109,7 @@ def write_section(path: Path, section: str) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10,100,1000,10000")
     parser.add_argument("--seconds", type=float, default=3.0, help="least CPU time measured per row [s]")
     parser.add_argument("--horizon", type=int, default=200,

@@ -23,7 +23,6 @@ step leaves them (its time measured alone is often a third of that).
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import re
 import shutil
@@ -31,6 +30,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from agent.cli import OneLineArgumentParser
 
 import numpy as np
 
@@ -79,7 +80,7 @@ def probe(target: str) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reference", type=Path, required=True, help="a tree (git worktree) with agent/ and sim/")
     parser.add_argument("--pairs", type=int, default=6, help="runs of --steps steps of both worlds")
     parser.add_argument("--steps", type=int, default=200)

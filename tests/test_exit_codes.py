@@ -81,12 +81,15 @@ def test_sim_exits_1_when_the_swarm_does_not_meet_and_still_writes_the_result(tm
 @pytest.mark.parametrize("args", [("sim", "scenarios/absent.toml"), ("sim", "no-such-scenario"),
                                   ("launch", "paper3", "--drop", "2"), ("launch", "paper3", "--cpu-latency-us", "-1"),
                                   ("launch", "paper3", "--router", "--multicast"),
-                                  ("monitor", "--swarm", "s", "--foxglove", "70000")])
+                                  ("monitor", "--swarm", "s", "--foxglove", "70000"),
+                                  # what argparse refuses: one line too, not its usage block
+                                  ("launch", "paper3", "--no-such-flag"), ("sim",), ("frobnicate",),
+                                  ("launch", "paper3", "--time-scale", "fast"), ("estop", "--swarm")])
 def test_bad_input_exits_2_with_one_line(args):
     completed = tether(*args)
     assert completed.returncode == 2, completed.stderr
-    assert "Traceback" not in completed.stderr
-    assert len([line for line in completed.stderr.splitlines() if "error" in line or "tether" in line]) >= 1
+    lines = completed.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tether"), completed.stderr
 
 
 @pytest.mark.parametrize("value", ["-5", "1000001"])
