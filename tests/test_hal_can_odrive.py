@@ -16,6 +16,7 @@ import pytest
 from agent.hal import odrive_protocol as proto
 from agent.hal.can_odrive import CanODrive
 from sim.drives import SimulatedDrives
+from sim.lab.swarmlab import wait_for
 
 TICK_S = 0.1
 HEARTBEAT_S = 0.1
@@ -192,11 +193,16 @@ def test_no_drives_means_unhealthy_never_raises():
 def test_odometry_from_encoder_estimates(bench):
     hal, drives, _ = bench
     run_agent_loop(hal, 1.5)
+    assert hal.read().v_mps == pytest.approx(0.3, abs=0.02)
+    # At rest, the last estimates say where the wheels stand (while moving, the pose lags the
+    # axes by the estimates' age, which a loaded machine stretches).
+    hal.stop()
+    wait_for(lambda: all(drives.axis(node).velocity_rev_s == 0.0 for node in (LEFT, RIGHT)), 5.0, "the wheels to stop")
+    time.sleep(0.1)  # ten estimate periods after the wheels stopped
     pose = hal.read()
     wheel_turns = drives.axis(LEFT).position_rev
-    assert pose.x_m == pytest.approx(wheel_turns * 2 * math.pi * hal.params.wheel_radius_m,
-                                     abs=0.01)
-    assert pose.v_mps == pytest.approx(0.3, abs=0.02)
+    assert pose.v_mps == pytest.approx(0.0, abs=1e-9)
+    assert pose.x_m == pytest.approx(wheel_turns * 2 * math.pi * hal.params.wheel_radius_m, abs=1e-3)
 
 
 def test_mirrored_motor_direction():
