@@ -29,7 +29,7 @@ from pathlib import Path
 import psutil
 
 from agent.cli import OneLineArgumentParser
-from sim.processes import ProcessGroup, free_dual_ports, free_ports, read_events, tether_command
+from sim.processes import ProcessGroup, free_dual_ports, free_ports, read_events, start_router, tether_command
 
 ROOT = Path(__file__).resolve().parents[1]
 TETHER = tether_command()
@@ -124,8 +124,7 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
     router_endpoint = None
     if topology == "router":
         router_endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
-        group.start("router", [*TETHER, "router", "--listen", router_endpoint, "--no-multicast-scouting"],
-                    workdir / f"{swarm}-router.log")
+        start_router(group, router_endpoint, workdir / f"{swarm}-router.log")  # its clients after it
 
     def zenoh_options(index: int) -> list[str]:
         if router_endpoint is not None:

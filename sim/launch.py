@@ -51,6 +51,7 @@ from sim.processes import (
     free_udp_port,
     last_event,
     read_events,
+    start_router,
     tether_command,
     wait_for_banner,
 )
@@ -264,11 +265,7 @@ def launch(scenario: Any, scenario_path: Path, settings: LaunchSettings, console
     monitor_log = log_dir / "monitor.log"
     try:
         if router_endpoint is not None:  # first: the others connect to it
-            router = group.start("router", [*tether_command(), "router", "--listen", router_endpoint,
-                                            "--no-multicast-scouting"], log_dir / "router.log")
-            # A Zenoh client that meets no router at open exits: the others start once it listens.
-            if not wait_for_banner(router, '"event":"listening"', 20.0):
-                raise RunFailed(f"the router did not open on {router_endpoint} (log {router.log_path})")
+            start_router(group, router_endpoint, log_dir / "router.log")
         monitor_argv = [*tether_command(), "monitor", *common, "--scenario", str(scenario_path),
                         "--json", str(result_path), "--until-converged", "--duration", str(scenario.sim.duration),
                         "--quiet", *network(len(ids)), *trust(None)]

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from agent.errors import RunFailed
+
 
 def tether_command() -> list[str]:
     """How to start a `tether` subcommand with this interpreter."""
@@ -137,6 +139,17 @@ class ProcessGroup:
                 child.process.wait(5.0)
             if child.log_file is not None and not child.log_file.closed:
                 child.log_file.close()
+
+
+def start_router(group: ProcessGroup, endpoint: str, log_path: Path, timeout_s: float = 20.0) -> Child:
+    """A ``tether router`` listening on ``endpoint`` (no multicast scouting), returned once
+    it logs ``listening``: a Zenoh client that meets no router when it opens exits, so its
+    clients start after this. Raises RunFailed naming the log if it does not open."""
+    router = group.start("router", [*tether_command(), "router", "--listen", endpoint, "--no-multicast-scouting"],
+                         log_path)
+    if not wait_for_banner(router, '"event":"listening"', timeout_s):
+        raise RunFailed(f"the router did not open on {endpoint} (log {log_path})")
+    return router
 
 
 def wait_for_banner(child: Child, text: str, timeout_s: float) -> bool:
