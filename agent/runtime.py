@@ -296,9 +296,11 @@ class AgentRuntime:
     # -------------------------------------------------------------- the parts of a tick
 
     def _blind_tick(self, tick: int) -> TickReport:
-        """A tick with no pose ever read: wheels stopped, nothing published."""
+        """A tick with no pose ever read: wheels stopped, nothing published, mode ``hold`` (a
+        HAL fault tick)."""
         self.drive.stop()
-        self.stats.hal_fault_ticks += 1
+        self._set_mode(tick, "hold", frozenset(), "no pose read from the HAL yet")
+        self.stats.count_mode("hold", hal_fault=True)
         self.stats.ticks += 1
         return TickReport(tick, "hold", (0.0, 0.0), self.links, frozenset(), frozenset(), frozenset(), frozenset())
 

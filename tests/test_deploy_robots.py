@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from agent.config import load_agent_config
+from sim.lab.swarmlab import wait_for
 from sim.processes import free_ports, free_udp_port, read_events, stop_process
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,15 +61,6 @@ def test_p3dx_on_socketcan_with_odrives_and_tls():
     assert str(tls.root_ca_certificate) == "/etc/tether/certs/ca.crt"
     assert str(tls.connect_certificate) == f"/etc/tether/certs/{config.id}.crt"
     assert str(tls.connect_private_key) == f"/etc/tether/certs/{config.id}.key"
-
-
-def wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.1)
-    return False
 
 
 @pytest.mark.integration
@@ -112,14 +104,16 @@ def test_p3dx_config_runs_with_simulated_drives(tmp_path):
               "--bus-option", f"port={bus_port}", "--nodes", "0,1")
         time.sleep(1.0)
         agent, agent_log = start("agent", "agent", "--config", str(config))
-        assert wait_for(lambda: any(e["event"] == "start" for e in read_events(agent_log)), 30), agent_log.read_text()
+        wait_for(lambda: any(e["event"] == "start" for e in read_events(agent_log)), 30, "the agent's start",
+                 agent_log.read_text)
         opened = [e for e in read_events(agent_log) if e["event"] == "hal_open"]
         assert opened and opened[0]["ok"] is True and opened[0]["backend"] == "can-odrive", opened
         assert all(e["robot"] == "p3dx-01" for e in read_events(agent_log))
         # An observer on the router sees the robot's liveliness token.
         monitor, monitor_log = start("monitor", "monitor", "--swarm", swarm, "--connect",
                                      f"tcp/127.0.0.1:{router_port}", "--quiet", "--roster", str(fleet.roster))
-        assert wait_for(lambda: '"event":"robot_alive"' in monitor_log.read_text(), 20), monitor_log.read_text()
+        wait_for(lambda: '"event":"robot_alive"' in monitor_log.read_text(), 20, "the monitor hearing the robot",
+                 monitor_log.read_text)
         assert agent.poll() is None
         agent.send_signal(signal.SIGTERM)
         assert agent.wait(10) == 0

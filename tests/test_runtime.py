@@ -456,6 +456,53 @@ def test_a_hal_that_raises_never_ends_the_loop(log_lines):
     assert any(e["event"] == "hal_fault" and e["reason"] == "hal read failed" for e in log_lines())
 
 
+class NeverReads(SingleIntegratorHal):
+    """A backend whose every read() raises: no pose is ever known."""
+
+    def read(self):
+        raise OSError("no encoder answers")
+
+
+def test_a_robot_that_never_read_a_pose_stops_its_wheels_publishes_nothing_and_goes_on(log_lines):
+    config = make_config()
+    clock = FakeClock(T0 - 0.05)
+    transport = FakeTransport(clock)
+    hal = NeverReads(max_speed_mps=1.0, clock=lambda: clock()).open()
+    runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
+    follow(transport, "b", (2.0, 0.0))
+    stats = runtime.run(max_ticks=5)
+    assert (stats.ticks, stats.hold_ticks, stats.hal_fault_ticks) == (5, 5, 5)
+    assert transport.published == []  # no state without a position to put in it
+    assert hal.truth().v_mps == 0.0 and runtime.mode == "hold"
+    modes = [e for e in log_lines() if e["event"] == "mode"]
+    assert [(e["tick"], e["mode"], e["reason"]) for e in modes] == [(0, "hold", "no pose read from the HAL yet")]
+    assert sum(e["event"] == "hal_read_failed" for e in log_lines()) >= 1
+
+
+class FailingPublishes(FakeTransport):
+    """A transport whose publish_state raises on ticks 1 and 2 (a session closing under us)."""
+
+    def publish_state(self, message, beacon=False):
+        if message.tick in (1, 2):
+            raise RuntimeError("session closed")
+        super().publish_state(message, beacon)
+
+
+def test_a_failed_publish_is_logged_and_the_robot_keeps_deciding_and_publishing(log_lines):
+    config = make_config()
+    clock = FakeClock(T0 - 0.05)
+    transport = FailingPublishes(clock)
+    hal = SingleIntegratorHal(initial_pose=(0.0, 0.0, 0.0), max_speed_mps=1.0,
+                              clock=RobotClock(config.t0, config.time_scale, clock)).open()
+    runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
+    follow(transport, "b", (2.0, 0.0))
+    stats = runtime.run(max_ticks=6)
+    assert stats.ticks == 6 and stats.decide_errors == 0
+    assert [m.tick for m in transport.published] == [0, 3, 4, 5]
+    assert [m.seq for m in transport.published] == [0, 3, 4, 5]  # the lost states' numbers are not reused
+    assert [e["tick"] for e in log_lines() if e["event"] == "publish_failed"] == [1, 2]
+
+
 def test_a_wheeled_hal_publishes_its_control_point_and_drives_it():
     from agent.hal.sim_p3dx import SimP3DX
 

@@ -79,14 +79,17 @@ def _deep_update(data: dict[str, Any], updates: dict[str, Any]) -> dict[str, Any
     return data
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float, what: str) -> Any:
+def wait_for(condition: Callable[[], Any], timeout_s: float, what: str, detail: Callable[[], str] | None = None,
+             poll_s: float = 0.1) -> Any:
+    """``condition()``'s first truthy value, polled every ``poll_s`` seconds; AssertionError
+    naming ``what`` (and ``detail()``, e.g. a log, read then) after ``timeout_s`` seconds."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = condition()
         if value:
             return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}" + (f": {detail()}" if detail else ""))
 
 
 class SwarmRun:
@@ -491,11 +494,9 @@ class Drives:
         (AssertionError with the log if they do not within ``timeout_s``)."""
         before = len(self.events("fault_injected"))
         self.process.send_signal(DRIVE_FAULTS[fault])
-        deadline = time.monotonic() + timeout_s
-        while len(self.events("fault_injected")) == before:
-            assert self.process.poll() is None and time.monotonic() < deadline, \
-                f"no fault_injected report for {fault} within {timeout_s} s: {self.log.read_text(errors='replace')}"
-            time.sleep(0.01)
+        wait_for(lambda: len(self.events("fault_injected")) > before or self.process.poll() is not None, timeout_s,
+                 f"the drives to report {fault}", lambda: self.log.read_text(errors="replace"), poll_s=0.01)
+        assert self.process.poll() is None, self.log.read_text(errors="replace")
 
     def stop(self) -> dict[str, dict[str, Any]]:
         """SIGTERM (SIGKILL after 10 s); its reports (``fault_injected``, ``setpoints_zero``,
