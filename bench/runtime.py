@@ -220,9 +220,9 @@ def run_case(count: int, seconds: float, workdir: Path, signing: bool = True, li
         "topology": topology,
         "cpu_latency": "none" if cpu_latency_us is None else f"{cpu_latency_us} us",
         "measured_s": round(measured_s, 1),
-        "latency_p50_ms": statistics.median(s["latency_p50_ms"] for s in stops),
+        "latency_p50_ms": round(statistics.median(s["latency_p50_ms"] for s in stops), 3),
         "latency_p99_ms": max(s["latency_p99_ms"] for s in stops),
-        "jitter_p50_ms": statistics.median(s["jitter_p50_ms"] for s in stops),
+        "jitter_p50_ms": round(statistics.median(s["jitter_p50_ms"] for s in stops), 3),
         "jitter_p99_ms": max(s["jitter_p99_ms"] for s in stops),
         "gather_missed_pct": round(100.0 * missed_in_window / (count * ticks_measured), 2),
         "gather_missed_run_pct": round(100.0 * missed / max(ticks, 1), 2),
@@ -263,7 +263,8 @@ def markdown(rows: list[dict], seconds: float, busy_before_pct: float | None = N
         f"Measured by `bench/runtime.py` on {platform.machine()} with {cpu_count} CPU(s)"
         + (f" ({busy_before_pct:.0f} % busy in the 3 s before the first case)" if busy_before_pct is not None else "")
         + f", {seconds:.0f} s per case, 10 Hz ticks, real `tether agent` processes on loopback (explicit endpoints, "
-        "full mesh, no multicast; link `tcp+datagrams`: states as UDP datagrams to every other agent, as `tether launch`). Latency: receive time minus the sender's publish time of fresh states "
+        "no multicast; topology `mesh`: every agent a Zenoh peer of every other, `router`: one `tether router`, "
+        "every agent its client; link `tcp+datagrams`: states as UDP datagrams to every other agent, as `tether launch`). Latency: receive time minus the sender's publish time of fresh states "
         "(same clock). Jitter: how late each tick started. Gather missed: ticks where some linked neighbour's "
         "tick-k state had not arrived by the 0.4 h deadline, plus ticks skipped, in the measurement window (whole run: also "
         "start-up, the late agent's join and kill, and the shutdown). Discovery: a new agent until every other agent "
