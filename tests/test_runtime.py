@@ -76,12 +76,15 @@ def log_lines():
     logging.getLogger("tether").handlers.clear()
 
 
-def make_runtime(config=None, start=T0 - 0.05, position=(0.0, 0.0)):
+def make_runtime(config=None, start=T0 - 0.05, position=(0.0, 0.0), hal_class=SingleIntegratorHal,
+                 transport_class=FakeTransport):
+    """A runtime on a fake clock: ``hal_class`` (a single integrator or a subclass) at
+    ``position``, ``transport_class`` (the in-memory transport or a subclass)."""
     config = config or make_config()
     clock = FakeClock(start)
-    transport = FakeTransport(clock)
-    hal = SingleIntegratorHal(initial_pose=(*position, 0.0), max_speed_mps=config.controller.max_speed,
-                              clock=RobotClock(config.t0, config.time_scale, clock)).open()
+    transport = transport_class(clock)
+    hal = hal_class(initial_pose=(*position, 0.0), max_speed_mps=config.controller.max_speed,
+                    clock=RobotClock(config.t0, config.time_scale, clock)).open()
     runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
     return runtime, transport, clock, hal
 
@@ -440,11 +443,7 @@ class FailingReads(SingleIntegratorHal):
 
 
 def test_a_hal_that_raises_never_ends_the_loop(log_lines):
-    config = make_config()
-    clock = FakeClock(T0 - 0.05)
-    transport = FakeTransport(clock)
-    hal = FailingReads(max_speed_mps=1.0, clock=lambda: clock()).open()
-    runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
+    runtime, transport, clock, hal = make_runtime(hal_class=FailingReads)
     follow(transport, "b", (2.0, 0.0))
     stats = runtime.run(max_ticks=6)
     assert stats.ticks == 6
@@ -464,11 +463,7 @@ class NeverReads(SingleIntegratorHal):
 
 
 def test_a_robot_that_never_read_a_pose_stops_its_wheels_publishes_nothing_and_goes_on(log_lines):
-    config = make_config()
-    clock = FakeClock(T0 - 0.05)
-    transport = FakeTransport(clock)
-    hal = NeverReads(max_speed_mps=1.0, clock=lambda: clock()).open()
-    runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
+    runtime, transport, clock, hal = make_runtime(hal_class=NeverReads)
     follow(transport, "b", (2.0, 0.0))
     stats = runtime.run(max_ticks=5)
     assert (stats.ticks, stats.hold_ticks, stats.hal_fault_ticks) == (5, 5, 5)
@@ -489,12 +484,7 @@ class FailingPublishes(FakeTransport):
 
 
 def test_a_failed_publish_is_logged_and_the_robot_keeps_deciding_and_publishing(log_lines):
-    config = make_config()
-    clock = FakeClock(T0 - 0.05)
-    transport = FailingPublishes(clock)
-    hal = SingleIntegratorHal(initial_pose=(0.0, 0.0, 0.0), max_speed_mps=1.0,
-                              clock=RobotClock(config.t0, config.time_scale, clock)).open()
-    runtime = AgentRuntime(config, transport, hal, clock=clock, sleep=clock.sleep)
+    runtime, transport, clock, hal = make_runtime(transport_class=FailingPublishes)
     follow(transport, "b", (2.0, 0.0))
     stats = runtime.run(max_ticks=6)
     assert stats.ticks == 6 and stats.decide_errors == 0
