@@ -198,7 +198,8 @@ def test_odometry_from_encoder_estimates(bench):
     # axes by the estimates' age, which a loaded machine stretches).
     hal.stop()
     wait_for(lambda: all(drives.axis(node).velocity_rev_s == 0.0 for node in (LEFT, RIGHT)), 5.0, "the wheels to stop")
-    time.sleep(0.1)  # ten estimate periods after the wheels stopped
+    # the estimates that say so reach the HAL (on a loaded machine, more than a few periods later)
+    wait_for(lambda: hal.read().v_mps == 0.0, 5.0, "the estimates to say the wheels stand", poll_s=0.01)
     pose = hal.read()
     wheel_turns = drives.axis(LEFT).position_rev
     assert pose.v_mps == pytest.approx(0.0, abs=1e-9)
